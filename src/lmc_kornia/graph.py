@@ -1,0 +1,508 @@
+"""The correspondence graph of LMCNet, its Laplacian, eigenpairs and the smoothing operator.
+
+Section 3.1-3.2 of Liu et al., "Learnable Motion Coherence for Correspondence Pruning"
+(CVPR 2021). A putative correspondence is a node ``(x0, y0, x1, y1)``; the graph links each
+node to its k nearest nodes in that 4-D space. A motion field ``m`` (``(N, C)``) is smooth on
+the graph when ``mᵀ L m`` is small, and the smooth field closest to the observed one,
+
+    argmin_s ‖s − m‖² + η sᵀ L s                                   (Eq. 2)
+
+is ``s = (I + ηL)^{-1} m = U diag(1 / (1 + ηλ)) Uᵀ m`` (Proposition 1), truncated in the
+paper to the ``k_e`` smallest eigenpairs ``(λ, U)`` of ``L``.
+
+The graph follows the authors' implementation exactly (their ``small_min`` graph):
+
+1. k + 1 nearest nodes, the node itself included, squared Euclidean distance ``d²``;
+2. ``w = exp(−d² / σ²)``, raised to at least ``min_weight``, the diagonal set to 0;
+3. ``A = (W + Wᵀ) / 2``;  4. ``Â = D^{-1/2} A D^{-1/2}`` with ``D = diag(A1)``;
+5. ``L = diag(Â1) − Â`` (``laplacian="reference"``) or the textbook ``I − Â``
+   (``laplacian="normalized"``).
+
+No library computes the smallest eigenpairs of many sparse Laplacians at once on CPU and
+CUDA, so this module implements a batched Chebyshev-filtered subspace iteration (Zhou,
+Saad, Tiago & Chelikowsky, J. Comput. Phys. 2006) on a block-diagonal sparse matrix: its
+cost is linear in N (sparse products with an ``N x p`` block), unlike a dense ``eigh``.
+Small graphs (a few hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then
+faster. ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as
+``method="scipy"`` for comparison; see ``benchmarks/`` for the measurements.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from lmc_kornia.checks import check_finite_rows, check_mask, check_points, masked_fill_rows
+
+LaplacianKind = Literal["reference", "normalized"]
+EigMethod = Literal["auto", "chebyshev", "dense", "scipy"]
+
+_CDIST_CHUNK_ELEMS = 1 << 24
+
+
+def knn_graph(
+    xs: Tensor, knn: int = 8, mask: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """k nearest neighbours of every correspondence in the 4-D space, the node itself included.
+
+    Args:
+        xs: correspondences :math:`(B, N, D)`, usually ``(x0, y0, x1, y1)``.
+        knn: neighbours besides the node itself; ``min(knn + 1, N)`` are returned.
+        mask: :math:`(B, N)` bool, true for real rows; padding is never a neighbour.
+
+    Returns:
+        ``(idx, dist2, valid)``: neighbour indices :math:`(B, N, k)` (int64), squared
+        distances :math:`(B, N, k)` and a bool :math:`(B, N, k)` that is false for slots of
+        items with fewer than ``k`` real rows and for padding rows.
+    """
+    if xs.dim() != 3:
+        raise ValueError(f"xs must have shape (B, N, D), got {tuple(xs.shape)}")
+    if knn < 0:
+        raise ValueError(f"knn must be >= 0, got {knn}")
+    b, n, _ = xs.shape
+    m = check_mask(mask, xs)
+    k = min(knn + 1, n)
+    if n == 0 or b == 0:
+        empty = torch.zeros(b, n, k, dtype=torch.long, device=xs.device)
+        return empty, empty.to(xs.dtype), empty.bool()
+    x = masked_fill_rows(xs, m)
+    chunk = max(1, _CDIST_CHUNK_ELEMS // max(1, b * n))
+    idx_parts, d_parts = [], []
+    padded = not bool(m.all())
+    for s in range(0, n, chunk):
+        # exact differences, not the matmul expansion: neighbours must not depend on rounding
+        d = torch.cdist(x[:, s : s + chunk], x, compute_mode="donot_use_mm_for_euclid_dist")
+        if padded:
+            d.masked_fill_(~m[:, None, :], float("inf"))
+        dk, ik = torch.topk(d, k, dim=-1, largest=False, sorted=True)
+        idx_parts.append(ik)
+        d_parts.append(dk)
+    idx = torch.cat(idx_parts, 1)
+    dist2 = torch.cat(d_parts, 1) ** 2
+    valid = torch.isfinite(dist2) & m[:, :, None]
+    dist2 = torch.where(valid, dist2, torch.zeros((), dtype=xs.dtype, device=xs.device))
+    idx = torch.where(valid, idx, torch.arange(n, device=xs.device)[None, :, None].expand_as(idx))
+    return idx, dist2, valid
+
+
+@dataclass
+class GraphLaplacian:
+    """A batch of sparse graph Laplacians ``L = diag(r) − Â`` (block-diagonal storage).
+
+    Attributes:
+        adj: the normalised adjacency ``Â`` of all items as one sparse CSR matrix
+            :math:`(B N, B N)`, block-diagonal, float.
+        diag: :math:`(B, N)` diagonal ``r``: ``Â1`` for the reference form, 1 for ``I − Â``
+            (0 on padding rows, which are therefore inert).
+        mask: :math:`(B, N)` real rows.
+        knn_idx, knn_valid: the kNN graph it was built from, :math:`(B, N, k)`.
+    """
+
+    adj: Tensor
+    diag: Tensor
+    mask: Tensor
+    knn_idx: Tensor
+    knn_valid: Tensor
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.diag.shape[0], self.diag.shape[1])
+
+    def matvec(self, x: Tensor) -> Tensor:
+        """``L x`` for a block :math:`(B, N, C)`; returns :math:`(B, N, C)`."""
+        b, n = self.shape
+        c = x.shape[-1]
+        ax = torch.sparse.mm(self.adj, x.reshape(b * n, c)).reshape(b, n, c)
+        return self.diag.unsqueeze(-1) * x - ax
+
+    def to_dense(self) -> Tensor:
+        """The dense Laplacians :math:`(B, N, N)`; for tests and small graphs only."""
+        b, n = self.shape
+        a = self.adj.to_dense().reshape(b, n, b, n)
+        a = a[torch.arange(b), :, torch.arange(b), :]
+        return torch.diag_embed(self.diag) - a
+
+    def upper_bound(self) -> Tensor:
+        """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`."""
+        b, n = self.shape
+        rows = self.adj.to_sparse_coo().coalesce()
+        radius = torch.zeros(b * n, dtype=self.diag.dtype, device=self.diag.device)
+        radius.index_add_(0, rows.indices()[0], rows.values().abs())
+        return (self.diag.abs() + radius.reshape(b, n)).amax(dim=1)
+
+
+def graph_laplacian(
+    xs: Tensor,
+    knn: int = 8,
+    sigma: float = 0.1,
+    min_weight: float = 0.05,
+    mask: Tensor | None = None,
+    laplacian: LaplacianKind = "reference",
+    dtype: torch.dtype | None = None,
+) -> GraphLaplacian:
+    """Build the LMCNet graph Laplacian of a batch of correspondences (steps 1-5 above).
+
+    Args:
+        xs: :math:`(B, N, 4)` correspondences.
+        knn: neighbours per node besides itself (8 in the paper).
+        sigma: Gaussian width of ``w = exp(−d²/σ²)``.
+        min_weight: lower clamp of the kNN weights (``min_connect`` of the reference).
+        mask: :math:`(B, N)` real rows; padding rows get no edges and a zero row in ``L``.
+        laplacian: ``"reference"`` for ``diag(Â1) − Â`` (the authors'), ``"normalized"``
+            for ``I − Â``.
+        dtype: dtype of the operator (defaults to ``xs.dtype``).
+
+    Returns:
+        A :class:`GraphLaplacian`; no gradient flows through it.
+    """
+    check_points(xs)
+    if laplacian not in ("reference", "normalized"):
+        raise ValueError(f"laplacian must be 'reference' or 'normalized', got {laplacian!r}")
+    if sigma <= 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    m = check_mask(mask, xs)
+    dtype = dtype or xs.dtype
+    xs = xs.detach()
+    check_finite_rows(xs, m)
+    b, n, _ = xs.shape
+    idx, dist2, valid = knn_graph(xs, knn, m)
+    k = idx.shape[-1]
+    dev = xs.device
+    w = torch.exp(-dist2.to(dtype) / sigma**2).clamp_min(min_weight)
+    self_loop = idx == torch.arange(n, device=dev)[None, :, None]
+    w = torch.where(valid & ~self_loop, w, torch.zeros((), dtype=dtype, device=dev))
+    offset = (torch.arange(b, device=dev) * n)[:, None, None]
+    rows = (torch.arange(n, device=dev)[None, :, None] + offset).expand(b, n, k).reshape(-1)
+    cols = (idx + offset).reshape(-1)
+    vals = 0.5 * w.reshape(-1)
+    keep = vals > 0
+    rows, cols, vals = rows[keep], cols[keep], vals[keep]
+    ij = torch.stack([torch.cat([rows, cols]), torch.cat([cols, rows])])
+    a = torch.sparse_coo_tensor(ij, torch.cat([vals, vals]), (b * n, b * n)).coalesce()
+    ai, av = a.indices(), a.values()
+    deg = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av)
+    inv_sqrt = torch.where(deg > 0, deg.clamp_min(torch.finfo(dtype).tiny).rsqrt(), 0.0)
+    av = av * inv_sqrt[ai[0]] * inv_sqrt[ai[1]]
+    adj = torch.sparse_coo_tensor(ai, av, (b * n, b * n)).coalesce().to_sparse_csr()
+    if laplacian == "reference":
+        diag = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av).reshape(b, n)
+    else:
+        diag = m.to(dtype)
+    return GraphLaplacian(adj=adj, diag=diag, mask=m, knn_idx=idx, knn_valid=valid)
+
+
+def _rayleigh_ritz(lap: GraphLaplacian, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Orthonormalise ``x`` :math:`(B, N, p)` and rotate it onto the Ritz vectors of ``L``."""
+    q, _ = torch.linalg.qr(x)
+    lq = lap.matvec(q)
+    h = q.transpose(1, 2) @ lq
+    theta, v = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
+    return theta, q @ v, lq @ v
+
+
+def _chebyshev_filter(lap: GraphLaplacian, x: Tensor, degree: int, cut: Tensor, upper: Tensor) -> Tensor:
+    """Scaled Chebyshev filter ``p(L) x`` damping ``[cut, upper]``, amplifying ``[0, cut)``.
+
+    ``cut``/``upper``: :math:`(B, 1, 1)`. The scaling keeps the block bounded (Zhou et al.
+    2006, Alg. 3.2) with the exact lower end 0 of a Laplacian's spectrum.
+    """
+    e = (upper - cut) / 2
+    c = (upper + cut) / 2
+    sigma = e / (0.0 - c)
+    tau = 2.0 / sigma
+    y = (lap.matvec(x) - c * x) * (sigma / e)
+    for _ in range(2, degree + 1):
+        sigma_new = 1.0 / (tau - sigma)
+        y_new = (lap.matvec(y) - c * y) * (2.0 * sigma_new / e) - (sigma * sigma_new) * x
+        x, y, sigma = y, y_new, sigma_new
+    return y
+
+
+def _eigs_chebyshev(
+    lap: GraphLaplacian, k_e: int, tol: float, max_iter: int, degree: int, seed: int
+) -> tuple[Tensor, Tensor]:
+    b, n = lap.shape
+    dtype, dev = lap.diag.dtype, lap.diag.device
+    p = min(int(lap.mask.sum(1).min()), k_e + max(8, k_e // 2))
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    x = torch.randn(b, n, p, generator=gen, dtype=dtype).to(dev)
+    x = x * lap.mask.unsqueeze(-1)
+    upper = lap.upper_bound().clamp_min(1e-12).reshape(b, 1, 1) * 1.01
+    theta, x, lx = _rayleigh_ritz(lap, x)
+    for _ in range(max_iter):
+        res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
+        if bool((res <= tol * upper.reshape(b, 1)).all()):
+            break
+        cut = theta[:, -1].reshape(b, 1, 1).clamp_max(upper * 0.99)
+        x = _chebyshev_filter(lap, x, degree, cut, upper)
+        theta, x, lx = _rayleigh_ritz(lap, x)
+    return theta[:, :k_e], x[..., :k_e]
+
+
+def _eigs_dense(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
+    vals, vecs = torch.linalg.eigh(lap.to_dense())
+    return vals[:, :k], vecs[..., :k]
+
+
+def _eigs_scipy(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
+    import numpy as np
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
+
+    b, n = lap.shape
+    coo = lap.adj.to_sparse_coo().coalesce().cpu()
+    big = sp.csr_matrix(
+        (coo.values().double().numpy(), coo.indices().numpy()), shape=(b * n, b * n)
+    )
+    diag = lap.diag.double().cpu().numpy()
+    vals = np.zeros((b, k))
+    vecs = np.zeros((b, n, k))
+    for i in range(b):
+        lap_i = sp.diags(diag[i]) - big[i * n : (i + 1) * n, i * n : (i + 1) * n]
+        if k >= n - 1:
+            w, v = np.linalg.eigh(lap_i.toarray())
+        else:
+            w, v = eigsh(lap_i, k=k, which="SA", tol=1e-10)
+        order = np.argsort(w)[:k]
+        vals[i], vecs[i] = w[order], v[:, order]
+    return torch.from_numpy(vals), torch.from_numpy(vecs)
+
+
+def laplacian_eigenpairs(
+    lap: GraphLaplacian,
+    k_e: int,
+    method: EigMethod = "auto",
+    tol: float = 1e-7,
+    max_iter: int = 100,
+    degree: int = 12,
+    dense_below: int = 400,
+    seed: int = 0,
+) -> tuple[Tensor, Tensor]:
+    """The ``k_e`` smallest eigenpairs of each Laplacian of a batch.
+
+    Items with fewer than ``k_e`` real rows get as many pairs as they have rows; the
+    missing columns are zero vectors with eigenvalue 0, so they add nothing to
+    ``U g(λ) Uᵀ``. Padding rows of every eigenvector are 0.
+
+    Args:
+        lap: the batch of Laplacians (:func:`graph_laplacian`).
+        k_e: number of eigenpairs.
+        method: ``"chebyshev"`` (batched subspace iteration, linear in N), ``"dense"``
+            (``eigh``), ``"scipy"`` (``eigsh(which='SA')`` per item, the reference's way) or
+            ``"auto"``: dense for items with at most ``dense_below`` real rows, else Chebyshev.
+        tol: residual ``‖Lu − λu‖ <= tol·λ_max`` for every kept pair (Chebyshev only).
+        max_iter, degree: outer iterations and polynomial degree of the Chebyshev filter.
+        seed: seed of the random start block, so results are deterministic.
+
+    Returns:
+        ``eigvals`` :math:`(B, k_e)` ascending and ``eigvecs`` :math:`(B, N, k_e)`.
+    """
+    if method not in ("auto", "chebyshev", "dense", "scipy"):
+        raise ValueError(f"method must be auto|chebyshev|dense|scipy, got {method!r}")
+    if k_e < 1:
+        raise ValueError(f"k_e must be >= 1, got {k_e}")
+    b, n = lap.shape
+    dtype, dev = lap.diag.dtype, lap.diag.device
+    vals = torch.zeros(b, k_e, dtype=dtype, device=dev)
+    vecs = torch.zeros(b, n, k_e, dtype=dtype, device=dev)
+    n_valid = lap.mask.sum(1)
+    if n == 0 or b == 0:
+        return vals, vecs
+    big = n_valid > max(dense_below, 3 * k_e) if method == "auto" else n_valid > 0
+    if method in ("chebyshev", "auto") and bool(big.any()):
+        sel = big.nonzero().squeeze(1)
+        sub = _select(lap, sel)
+        kk = min(k_e, int(n_valid[sel].min()))
+        if method == "chebyshev" and kk < k_e:
+            raise ValueError(f"method='chebyshev' needs at least k_e={k_e} rows per item")
+        w, v = _eigs_chebyshev(sub, kk, tol, max_iter, degree, seed)
+        vals[sel, :kk], vecs[sel, :, :kk] = w, v
+    small = ~big if method in ("chebyshev", "auto") else n_valid > 0
+    for i in small.nonzero().squeeze(1).tolist():
+        nv = int(n_valid[i])
+        if nv == 0:
+            continue
+        sub = _select(lap, torch.tensor([i], device=dev))
+        rows = lap.mask[i].nonzero().squeeze(1)
+        kk = min(k_e, nv)
+        if method == "scipy":
+            w, v = _eigs_scipy(sub, kk)
+        else:
+            dense = sub.to_dense()[0][rows][:, rows]
+            w_all, v_all = torch.linalg.eigh(dense)
+            w, v = w_all[None, :kk], torch.zeros(1, n, kk, dtype=dtype, device=dev)
+            v[0, rows] = v_all[:, :kk]
+        vals[i, :kk], vecs[i, :, :kk] = w[0].to(vals), v[0].to(vecs)
+    return vals, vecs
+
+
+def _select(lap: GraphLaplacian, sel: Tensor) -> GraphLaplacian:
+    """The sub-batch ``sel`` of a batch of Laplacians."""
+    b, n = lap.shape
+    if sel.numel() == b:
+        return lap
+    coo = lap.adj.to_sparse_coo().coalesce()
+    ij, v = coo.indices(), coo.values()
+    item = ij[0] // n
+    new_pos = torch.full((b,), -1, dtype=torch.long, device=sel.device)
+    new_pos[sel] = torch.arange(sel.numel(), device=sel.device)
+    keep = new_pos[item] >= 0
+    shift = (new_pos[item[keep]] - item[keep]) * n
+    ij = ij[:, keep] + shift[None]
+    nb = sel.numel()
+    adj = torch.sparse_coo_tensor(ij, v[keep], (nb * n, nb * n)).coalesce().to_sparse_csr()
+    return GraphLaplacian(adj, lap.diag[sel], lap.mask[sel], lap.knn_idx[sel], lap.knn_valid[sel])
+
+
+def laplacian_eigs(
+    xs: Tensor,
+    k_e: int = 32,
+    knn: int = 8,
+    sigma: float = 0.1,
+    min_weight: float = 0.05,
+    mask: Tensor | None = None,
+    laplacian: LaplacianKind = "reference",
+    method: EigMethod = "auto",
+) -> tuple[Tensor, Tensor]:
+    """The ``k_e`` smallest eigenpairs of the LMCNet graph Laplacian, on the fly.
+
+    Builds the graph of :func:`graph_laplacian` and solves in float64 on ``xs``'s device
+    (no gradient flows through the eigendecomposition, as in the reference).
+
+    Args:
+        xs: :math:`(B, N, 4)` correspondences ``(x0, y0, x1, y1)``, normalised coordinates.
+        k_e: number of eigenpairs (32 in the network, 128 for LMF in the paper).
+        knn, sigma, min_weight, laplacian: the graph (see :func:`graph_laplacian`).
+        mask: :math:`(B, N)` real rows of a padded batch.
+        method: see :func:`laplacian_eigenpairs`.
+
+    Returns:
+        ``eigvals`` :math:`(B, k_e)` and ``eigvecs`` :math:`(B, N, k_e)` in ``xs.dtype``; an
+        item with ``n < k_e`` real rows has zero columns beyond its ``n`` pairs.
+
+    Example:
+        >>> xs = torch.rand(2, 500, 4)
+        >>> lam, u = laplacian_eigs(xs, k_e=32)
+        >>> lam.shape, u.shape
+        (torch.Size([2, 32]), torch.Size([2, 500, 32]))
+    """
+    with torch.no_grad():
+        lap = graph_laplacian(xs, knn, sigma, min_weight, mask, laplacian, dtype=torch.float64)
+        vals, vecs = laplacian_eigenpairs(lap, k_e, method=method)
+    return vals.to(xs.dtype), vecs.to(xs.dtype)
+
+
+def _filter_gain(eigvals: Tensor, eta: Tensor | float) -> Tensor:
+    eta_t = torch.as_tensor(eta, dtype=eigvals.dtype, device=eigvals.device)
+    if eta_t.dim() == 1 and eta_t.numel() == eigvals.shape[0] and eta_t.numel() > 1:
+        eta_t = eta_t[:, None]
+    return 1.0 / (1.0 + eta_t * eigvals)
+
+
+def spectral_smooth(f: Tensor, eigvals: Tensor, eigvecs: Tensor, eta: Tensor | float) -> Tensor:
+    """Smooth a field on the graph with the truncated closed form of Proposition 1.
+
+    ``s = U diag(1 / (1 + ηλ)) Uᵀ f`` (Eq. 4 / Prop. 1 with the ``k_e`` smallest pairs).
+
+    Args:
+        f: :math:`(B, N, C)` field (motions, or learned features in a CR-Layer).
+        eigvals: :math:`(B, k)`; eigvecs: :math:`(B, N, k)`.
+        eta: smoothness weight, a float, a 0-d tensor (learnable in a CR-Layer) or :math:`(B,)`.
+
+    Returns:
+        :math:`(B, N, C)`, differentiable in ``f`` and ``eta``.
+    """
+    if f.dim() != 3 or eigvecs.dim() != 3 or eigvals.dim() != 2:
+        raise ValueError(
+            "spectral_smooth expects f (B, N, C), eigvals (B, k), eigvecs (B, N, k); got "
+            f"{tuple(f.shape)}, {tuple(eigvals.shape)}, {tuple(eigvecs.shape)}"
+        )
+    if eigvecs.shape[:2] != f.shape[:2] or eigvals.shape != (eigvecs.shape[0], eigvecs.shape[2]):
+        raise ValueError(
+            f"shapes do not agree: f {tuple(f.shape)}, eigvals {tuple(eigvals.shape)}, "
+            f"eigvecs {tuple(eigvecs.shape)}"
+        )
+    g = _filter_gain(eigvals, eta)
+    coef = eigvecs.transpose(1, 2) @ f
+    return eigvecs @ (g.unsqueeze(-1) * coef)
+
+
+class _SolveFn(torch.autograd.Function):
+    """``s = (I + ηL)^{-1} f`` with implicit differentiation in ``f`` and ``η``.
+
+    ``∂/∂f = (I + ηL)^{-1}`` (symmetric) and ``ds/dη = −(I + ηL)^{-1} L s``.
+    """
+
+    @staticmethod
+    def forward(ctx, f, eta, lap, tol, max_iter):  # type: ignore[override]
+        s = _cg(lap, f, eta.detach(), tol, max_iter)
+        ctx.save_for_backward(s, eta)
+        ctx.lap, ctx.tol, ctx.max_iter = lap, tol, max_iter
+        return s
+
+    @staticmethod
+    def backward(ctx, grad_s):  # type: ignore[override]
+        s, eta = ctx.saved_tensors
+        lap = ctx.lap
+        grad_f = _cg(lap, grad_s, eta.detach(), ctx.tol, ctx.max_iter)
+        grad_eta = None
+        if ctx.needs_input_grad[1]:
+            ls = lap.matvec(s.to(lap.diag.dtype)).to(s.dtype)
+            g = -(grad_f * ls).sum(dim=(1, 2))
+            grad_eta = g.sum().reshape(eta.shape) if eta.numel() == 1 else g.reshape(eta.shape)
+        return grad_f, grad_eta, None, None, None
+
+
+def _cg(lap: GraphLaplacian, f: Tensor, eta: Tensor, tol: float, max_iter: int) -> Tensor:
+    """Batched conjugate gradients on ``(I + ηL) s = f`` for every column of ``f`` ``(B, N, C)``."""
+    dtype = lap.diag.dtype
+    eta_b = eta.to(dtype).reshape(-1, 1, 1) if eta.numel() > 1 else eta.to(dtype).reshape(1, 1, 1)
+    rhs = f.to(dtype) * lap.mask.unsqueeze(-1)
+
+    def op(v: Tensor) -> Tensor:
+        return v + eta_b * lap.matvec(v)
+
+    x = rhs.clone()
+    r = rhs - op(x)
+    p = r.clone()
+    rs = (r * r).sum(1, keepdim=True)
+    stop = (tol**2) * (rhs * rhs).sum(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+    for _ in range(max_iter):
+        if bool((rs <= stop).all()):
+            break
+        ap = op(p)
+        denom = (p * ap).sum(1, keepdim=True)
+        alpha = torch.where(denom > 0, rs / denom.clamp_min(torch.finfo(dtype).tiny), 0.0)
+        x = x + alpha * p
+        r = r - alpha * ap
+        rs_new = (r * r).sum(1, keepdim=True)
+        beta = torch.where(rs > 0, rs_new / rs.clamp_min(torch.finfo(dtype).tiny), 0.0)
+        p = r + beta * p
+        rs = rs_new
+    return x.to(f.dtype)
+
+
+def solve_smooth(
+    f: Tensor, lap: GraphLaplacian, eta: Tensor | float, tol: float = 1e-8, max_iter: int = 500
+) -> Tensor:
+    """Exact smoothing ``s = (I + ηL)^{-1} f`` by batched conjugate gradients (ours, not the paper's).
+
+    The untruncated Proposition 1: equal to :func:`spectral_smooth` with all N eigenpairs.
+    Differentiable in ``f`` and ``eta`` by implicit differentiation (one more CG solve).
+
+    Args:
+        f: :math:`(B, N, C)`; lap: :class:`GraphLaplacian` of the same batch;
+        eta: float, 0-d tensor or :math:`(B,)`, must be >= 0 (keeps ``I + ηL`` SPD).
+
+    Returns:
+        :math:`(B, N, C)`, zero on padding rows.
+    """
+    if f.dim() != 3 or tuple(f.shape[:2]) != lap.shape:
+        raise ValueError(f"f must have shape {lap.shape} + (C,), got {tuple(f.shape)}")
+    eta_t = torch.as_tensor(eta, dtype=f.dtype, device=f.device)
+    if bool((eta_t.detach() < 0).any()):
+        raise ValueError("eta must be >= 0 for the exact solve")
+    return _SolveFn.apply(f, eta_t, lap, tol, max_iter)

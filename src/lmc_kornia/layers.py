@@ -1,0 +1,277 @@
+"""Layers of LMCNet (Sections 3.3-3.4 of the paper) on ``(B, C, N)`` feature tensors.
+
+Every layer acts per correspondence (a 1x1 convolution is a ``Conv1d(kernel_size=1)``)
+or pools over the N correspondences of one item. All of them take a ``(B, N)`` bool
+``mask`` of real rows, so padded batches give every item exactly what it gets alone:
+instance norm and the clustering softmax pool over real rows only, batch norm statistics
+count real rows only, padding rows are never neighbours and are zeroed on output.
+
+Which norm, epsilon and order each block uses follows the authors' implementation (see
+``shared/reference/official_lmcnet/README.md``): ContextNorm (Yi et al. 2018) blocks,
+the LC-Layer (Eq. 7), the CR-Layer (Eq. 6) and OANet's order-aware clustering.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from lmc_kornia.graph import GraphLaplacian, solve_smooth
+
+ETA_INIT = 10.0
+
+
+def _zero_pad(x: Tensor, mask: Tensor | None) -> Tensor:
+    return x if mask is None else x * mask[:, None, :].to(x.dtype)
+
+
+def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
+    """Instance norm over the correspondences of each item (no affine).
+
+    ``(x − mean_N) / sqrt(var_N + eps)`` with the biased variance, over real rows only.
+
+    Args:
+        x: :math:`(B, C, N)`; mask: :math:`(B, N)` or None.
+    """
+    if mask is None and x.shape[-1] > 1:
+        return F.instance_norm(x, eps=eps)
+    w = torch.ones_like(x[:, :1]) if mask is None else mask[:, None, :].to(x.dtype)
+    cnt = w.sum(-1, keepdim=True).clamp_min(1.0)
+    mean = (x * w).sum(-1, keepdim=True) / cnt
+    var = (((x - mean) * w) ** 2).sum(-1, keepdim=True) / cnt
+    return (x - mean) * torch.rsqrt(var + eps) * w
+
+
+class MaskedBatchNorm(nn.BatchNorm1d):
+    """``BatchNorm1d`` over ``(B, C, N)`` whose training statistics count real rows only.
+
+    Its parameters and buffers are those of ``nn.BatchNorm1d``, so checkpoints load as is.
+    """
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:  # type: ignore[override]
+        if mask is None or not self.training or bool(mask.all()):
+            return super().forward(x)
+        rows = x.transpose(1, 2)[mask]
+        out = torch.zeros_like(x.transpose(1, 2))
+        out[mask] = super().forward(rows)
+        return out.transpose(1, 2)
+
+
+class NormActConv(nn.Module):
+    """``[IN] → BN → ReLU → Conv1x1``, the unit every block of the reference is made of."""
+
+    def __init__(self, c_in: int, c_out: int, in_eps: float | None) -> None:
+        super().__init__()
+        self.in_eps = in_eps
+        self.bn = MaskedBatchNorm(c_in)
+        self.conv = nn.Conv1d(c_in, c_out, 1)
+
+    def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
+        if self.in_eps is not None:
+            x = instance_norm(x, mask, self.in_eps)
+        return self.conv(F.relu(self.bn(x, mask)))
+
+
+class ContextNorm(nn.Module):
+    """ContextNorm block (``PointCN``): ``x + Unit(Unit(x))`` with ``Unit = IN → BN → ReLU → Conv``.
+
+    Args:
+        channels: d; in_eps: instance-norm epsilon (1e-3 in a ContextNorm block, 1e-5 in the
+            filter of a CR-Layer).
+
+    Shape: :math:`(B, d, N) → (B, d, N)`.
+    """
+
+    def __init__(self, channels: int = 128, in_eps: float = 1e-3, residual: bool = True) -> None:
+        super().__init__()
+        self.unit1 = NormActConv(channels, channels, in_eps)
+        self.unit2 = NormActConv(channels, channels, in_eps)
+        self.residual = residual
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        y = self.unit2(self.unit1(x, mask), mask)
+        return _zero_pad(x + y if self.residual else y, mask)
+
+
+def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
+    """Features of the k neighbours: :math:`(B, C, N)`, idx :math:`(B, N, k)` → :math:`(B, C, N, k)`."""
+    b, c, n = x.shape
+    k = idx.shape[-1]
+    flat = idx.reshape(b, 1, n * k).expand(b, c, n * k)
+    return x.gather(2, flat).reshape(b, c, n, k)
+
+
+class LCLayer(nn.Module):
+    """Local Consensus layer (Eq. 7): max over the k neighbours of an MLP of ``f_i − f_j``.
+
+    ``Conv(d→8)`` bottleneck, ``Conv(8→8) → BN → ReLU → Conv(8→8)`` on every difference,
+    max over the neighbours (the node itself included), ``Conv(8→d)``.
+
+    Shape: :math:`(B, d, N)` with neighbours :math:`(B, N, k)` → :math:`(B, d, N)`.
+    """
+
+    def __init__(self, channels: int = 128, bottleneck: int = 8) -> None:
+        super().__init__()
+        self.down = nn.Conv1d(channels, bottleneck, 1)
+        self.mlp_in = nn.Conv2d(bottleneck, bottleneck, 1)
+        self.mlp_bn = MaskedBatchNorm(bottleneck)
+        self.mlp_out = nn.Conv2d(bottleneck, bottleneck, 1)
+        self.up = nn.Conv1d(bottleneck, channels, 1)
+
+    def forward(
+        self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor, mask: Tensor | None = None
+    ) -> Tensor:
+        f = self.down(x)
+        diff = f.unsqueeze(-1) - gather_neighbours(f, knn_idx)
+        h = self.mlp_in(diff)
+        b, c, n, k = h.shape
+        hb = h.permute(0, 1, 3, 2).reshape(b, c, k * n)
+        mk = knn_valid.permute(0, 2, 1).reshape(b, k * n)
+        h = self.mlp_bn(hb, mk).reshape(b, c, k, n).permute(0, 1, 3, 2)
+        h = self.mlp_out(F.relu(h))
+        h = h.masked_fill(~knn_valid[:, None], float("-inf")).amax(-1)
+        h = torch.where(torch.isfinite(h), h, torch.zeros((), dtype=h.dtype, device=h.device))
+        return _zero_pad(self.up(h), mask)
+
+
+class Smoother:
+    """What a CR-Layer smooths with: truncated eigenpairs (``"eig"``) or the exact solve (``"solve"``).
+
+    Built once per forward pass and shared by every CR-Layer.
+    """
+
+    def __init__(
+        self,
+        eigvals: Tensor | None = None,
+        eigvecs: Tensor | None = None,
+        laplacian: GraphLaplacian | None = None,
+    ) -> None:
+        if (eigvals is None or eigvecs is None) and laplacian is None:
+            raise ValueError("a Smoother needs eigenpairs or a GraphLaplacian")
+        self.eigvals, self.eigvecs, self.laplacian = eigvals, eigvecs, laplacian
+
+    def __call__(self, x: Tensor, eta: Tensor) -> Tensor:
+        """``R(η) x`` for features :math:`(B, C, N)`."""
+        if self.laplacian is not None:
+            return solve_smooth(x.transpose(1, 2), self.laplacian, eta).transpose(1, 2)
+        assert self.eigvals is not None and self.eigvecs is not None
+        g = 1.0 / (1.0 + eta * self.eigvals)
+        coef = x @ self.eigvecs
+        return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
+
+
+class CRLayer(nn.Module):
+    """Coherence Residual layer (Eq. 6): a filter of ``R(η) f − f`` with learnable η.
+
+    The filter is ``IN(1e-5) → BN → ReLU → Conv → IN(1e-5) → BN → ReLU → Conv``.
+
+    Shape: :math:`(B, d, N) → (B, d, N)`; η is a learnable scalar initialised to 10.
+    """
+
+    def __init__(self, channels: int = 128, eta_init: float = ETA_INIT) -> None:
+        super().__init__()
+        self.eta = nn.Parameter(torch.tensor([float(eta_init)]))
+        self.filter = ContextNorm(channels, in_eps=1e-5, residual=False)
+
+    def forward(self, x: Tensor, smoother: Smoother, mask: Tensor | None = None) -> Tensor:
+        # η < 0 would make (I + ηL) indefinite; the reference never clamps, training keeps it > 0
+        eta = self.eta.to(x.dtype).reshape(())
+        return self.filter(smoother(x, eta) - x, mask)
+
+
+class OrderAwareFilter(nn.Module):
+    """OANet's order-aware filter on pooled clusters :math:`(B, d, M) → (B, d, M)`.
+
+    ``u = Unit(x)`` (``IN → BN → ReLU → Conv`` over the M clusters), then with clusters as
+    channels ``u += Conv(ReLU(BN(u)))``, then ``Unit(u)``, plus the identity.
+    """
+
+    def __init__(self, channels: int = 128, clusters: int = 128) -> None:
+        super().__init__()
+        self.unit1 = NormActConv(channels, channels, 1e-3)
+        self.spatial = NormActConv(clusters, clusters, None)
+        self.unit3 = NormActConv(channels, channels, 1e-3)
+
+    def forward(self, x: Tensor) -> Tensor:
+        u = self.unit1(x, None).transpose(1, 2)
+        u = u + self.spatial(u, None)
+        return x + self.unit3(u.transpose(1, 2), None)
+
+
+class ClusterLayer(nn.Module):
+    """Order-aware clustering (OANet's DiffPool → OAFilter → DiffUnpool), 128 clusters.
+
+    ``S = softmax_N(Unit(f))``, ``P = f Sᵀ``, ``P ← OAFilter(P)``,
+    ``S' = softmax_M(Unit(f))``, output ``P S'``.
+
+    Shape: :math:`(B, d, N) → (B, d, N)`.
+    """
+
+    def __init__(self, channels: int = 128, clusters: int = 128) -> None:
+        super().__init__()
+        self.down = NormActConv(channels, clusters, 1e-3)
+        self.filter = OrderAwareFilter(channels, clusters)
+        self.up = NormActConv(channels, clusters, 1e-3)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        logits = self.down(x, mask)
+        if mask is not None:
+            logits = logits.masked_fill(~mask[:, None, :], float("-inf"))
+        s = torch.softmax(logits, dim=2)
+        pooled = self.filter(x @ s.transpose(1, 2))
+        s_up = torch.softmax(self.up(x, mask), dim=1)
+        return _zero_pad(pooled @ s_up, mask)
+
+
+class LMCBlock(nn.Module):
+    """One LMCBlock (Fig. 3): LC, ContextNorm, CR, clustering, LC, ContextNorm, CR.
+
+    ``f += LC0(f); f = CN0(f); f += CR0(f); f += Cluster(f); f += LC1(f); f = CN1(f);
+    f += CR1(f)``. With ``use_lc=False`` / ``use_cr=False`` (the paper's Table 5 ablations)
+    each LC- or CR-Layer is replaced by a ContextNorm block of similar cost.
+
+    Shape: :math:`(B, d, N) → (B, d, N)`.
+    """
+
+    def __init__(
+        self,
+        channels: int = 128,
+        clusters: int = 128,
+        use_lc: bool = True,
+        use_cr: bool = True,
+        eta_init: float = ETA_INIT,
+    ) -> None:
+        super().__init__()
+        self.use_lc, self.use_cr = use_lc, use_cr
+
+        def lc() -> nn.Module:
+            return LCLayer(channels) if use_lc else ContextNorm(channels, residual=False)
+
+        def cr() -> nn.Module:
+            return CRLayer(channels, eta_init) if use_cr else ContextNorm(channels, residual=False)
+
+        self.lc0, self.cn0, self.cr0 = lc(), ContextNorm(channels), cr()
+        self.cluster = ClusterLayer(channels, clusters)
+        self.lc1, self.cn1, self.cr1 = lc(), ContextNorm(channels), cr()
+
+    def _lc(self, layer: nn.Module, f: Tensor, knn: tuple[Tensor, Tensor], mask: Tensor | None) -> Tensor:
+        return layer(f, *knn, mask) if self.use_lc else layer(f, mask)
+
+    def _cr(self, layer: nn.Module, f: Tensor, smoother: Smoother | None, mask: Tensor | None) -> Tensor:
+        return layer(f, smoother, mask) if self.use_cr else layer(f, mask)
+
+    def forward(
+        self,
+        f: Tensor,
+        knn: tuple[Tensor, Tensor],
+        smoother: Smoother | None,
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        f = f + self._lc(self.lc0, f, knn, mask)
+        f = self.cn0(f, mask)
+        f = f + self._cr(self.cr0, f, smoother, mask)
+        f = f + self.cluster(f, mask)
+        f = f + self._lc(self.lc1, f, knn, mask)
+        f = self.cn1(f, mask)
+        return f + self._cr(self.cr1, f, smoother, mask)

@@ -1,0 +1,102 @@
+"""Laplacian Motion Fitting (Algorithm 1 of the paper), a handcrafted correspondence pruner.
+
+For correspondences ``(x0, y0, x1, y1)`` the motion is ``m = (x1 − x0, y1 − y0)``. Inliers
+of a rigid or smoothly deforming scene move coherently on the kNN graph of the
+correspondences, so the smooth field ``s = R(η) m`` (Proposition 1, ``R(η) = U diag(1 /
+(1 + ηλ)) Uᵀ`` with the ``k_e`` smallest Laplacian eigenpairs) stays close to their motion,
+while an outlier's motion is far from it: its residual ``‖s − m‖`` is large.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lmc_kornia.checks import check_finite_rows, check_mask, check_points, masked_fill_rows
+from lmc_kornia.graph import (
+    EigMethod,
+    LaplacianKind,
+    graph_laplacian,
+    laplacian_eigenpairs,
+    solve_smooth,
+    spectral_smooth,
+)
+
+
+def laplacian_motion_fitting(
+    xs: Tensor,
+    k_e: int = 128,
+    eta: float = 10.0,
+    threshold: float = 0.025,
+    knn: int = 8,
+    sigma: float = 0.1,
+    mask: Tensor | None = None,
+    min_weight: float = 0.05,
+    laplacian: LaplacianKind = "reference",
+    spectral: str = "eig",
+    eig_method: EigMethod = "auto",
+) -> dict[str, Tensor]:
+    """Score correspondences by their motion residual (Algorithm 1; paper defaults).
+
+    Args:
+        xs: :math:`(B, N, 4)` correspondences in normalised coordinates.
+        k_e: eigenpairs kept (128 in the paper's LMF).
+        eta: smoothness weight η of Eq. (2).
+        threshold: ε; a correspondence with ``‖R(η)m − m‖ < ε`` is an inlier.
+        knn, sigma, min_weight, laplacian: the graph (:func:`lmc_kornia.graph.graph_laplacian`).
+        mask: :math:`(B, N)` bool real rows of a padded batch.
+        spectral: ``"eig"`` (the paper) or ``"solve"`` (exact ``(I + ηL)^{-1} m``).
+        eig_method: see :func:`lmc_kornia.graph.laplacian_eigenpairs`.
+
+    Returns:
+        dict with ``residual`` :math:`(B, N, 2)` ``= R(η)m − m``, ``score`` :math:`(B, N)` its
+        norm and ``inliers`` :math:`(B, N)` bool (false on padding rows).
+
+    Example:
+        >>> out = laplacian_motion_fitting(torch.rand(1, 500, 4))
+        >>> out["score"].shape, out["inliers"].dtype
+        (torch.Size([1, 500]), torch.bool)
+    """
+    check_points(xs)
+    if spectral not in ("eig", "solve"):
+        raise ValueError(f"spectral must be 'eig' or 'solve', got {spectral!r}")
+    m = check_mask(mask, xs)
+    check_finite_rows(xs, m)
+    b, n, _ = xs.shape
+    if n == 0 or b == 0:
+        return {
+            "residual": xs.new_zeros(b, n, 2),
+            "score": xs.new_zeros(b, n),
+            "inliers": torch.zeros(b, n, dtype=torch.bool, device=xs.device),
+        }
+    xs = masked_fill_rows(xs.detach(), m)
+    motion = xs[..., 2:] - xs[..., :2]
+    with torch.no_grad():
+        lap = graph_laplacian(xs, knn, sigma, min_weight, m, laplacian, dtype=torch.float64)
+        if spectral == "solve":
+            smooth = solve_smooth(motion.double(), lap, eta)
+        else:
+            vals, vecs = laplacian_eigenpairs(lap, k_e, method=eig_method)
+            smooth = spectral_smooth(motion.double(), vals, vecs, eta)
+    residual = masked_fill_rows((smooth - motion.double()).to(xs.dtype), m)
+    score = residual.norm(dim=-1)
+    return {"residual": residual, "score": score, "inliers": (score < threshold) & m}
+
+
+class LaplacianMotionFitting(nn.Module):
+    """Module form of :func:`laplacian_motion_fitting` (kornia's function + module pairs).
+
+    Args: the keyword arguments of :func:`laplacian_motion_fitting`, fixed at construction.
+
+    Shape: ``forward(xs (B, N, 4), mask=None)`` returns the same dict.
+    """
+
+    def __init__(self, k_e: int = 128, eta: float = 10.0, threshold: float = 0.025, **graph: object) -> None:
+        super().__init__()
+        self.k_e, self.eta, self.threshold = k_e, eta, threshold
+        self.graph = graph
+
+    def forward(self, xs: Tensor, mask: Tensor | None = None) -> dict[str, Tensor]:
+        return laplacian_motion_fitting(
+            xs, self.k_e, self.eta, self.threshold, mask=mask, **self.graph  # type: ignore[arg-type]
+        )

@@ -1,0 +1,167 @@
+"""Graph, Laplacian, eigenpairs and smoothing (Section 3.1-3.2, Proposition 1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lmc_kornia.graph import (
+    graph_laplacian,
+    knn_graph,
+    laplacian_eigenpairs,
+    laplacian_eigs,
+    solve_smooth,
+    spectral_smooth,
+)
+
+
+def _projector(u: torch.Tensor) -> torch.Tensor:
+    return u @ u.transpose(-1, -2)
+
+
+def test_motion_residual_matches_reference(reference_dir):
+    ref = np.load(reference_dir / "reference_io.npz")
+    xs = torch.from_numpy(ref["xs"])[None]
+    lam, u = laplacian_eigs(xs, k_e=32)
+    motion = xs[..., 2:] - xs[..., :2]
+    residual = spectral_smooth(motion, lam, u, 10.0) - motion
+    torch.testing.assert_close(residual[0], torch.from_numpy(ref["motion_residual_eta10"]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(lam[0], torch.from_numpy(ref["eig_val"]), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("method", ["chebyshev", "scipy"])
+def test_eigenpairs_span_the_dense_subspace(reference_dir, method):
+    xs = torch.from_numpy(np.load(reference_dir / "reference_io.npz")["xs"])[None].double()
+    lap = graph_laplacian(xs, dtype=torch.float64)
+    lam_d, u_d = laplacian_eigenpairs(lap, 32, method="dense")
+    lam, u = laplacian_eigenpairs(lap, 32, method=method)
+    torch.testing.assert_close(lam, lam_d, atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u), _projector(u_d), atol=1e-5, rtol=0)
+
+
+def test_laplacian_reference_form_and_textbook_form():
+    xs = torch.rand(1, 50, 4, dtype=torch.float64)
+    ref = graph_laplacian(xs, laplacian="reference").to_dense()[0]
+    txt = graph_laplacian(xs, laplacian="normalized").to_dense()[0]
+    adj = -(ref - torch.diag(torch.diag(ref)))
+    torch.testing.assert_close(ref.sum(1), torch.zeros(50, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(txt, torch.eye(50, dtype=torch.float64) - adj)
+    torch.testing.assert_close(ref, ref.T)
+    assert torch.linalg.eigvalsh(ref).min() > -1e-10
+
+
+def test_graph_follows_the_reference_recipe():
+    """Dense re-derivation of steps 1-5 of the reference graph on a small problem."""
+    xs = torch.rand(1, 30, 4, dtype=torch.float64)
+    d2 = torch.cdist(xs[0], xs[0]) ** 2
+    idx = d2.topk(9, largest=False).indices
+    w = torch.zeros(30, 30, dtype=torch.float64)
+    w.scatter_(1, idx, torch.exp(-d2.gather(1, idx) / 0.01).clamp_min(0.05))
+    w.fill_diagonal_(0)
+    a = (w + w.T) / 2
+    dinv = a.sum(1).rsqrt()
+    ahat = dinv[:, None] * a * dinv[None]
+    expected = torch.diag(ahat.sum(1)) - ahat
+    torch.testing.assert_close(graph_laplacian(xs).to_dense()[0], expected)
+
+
+def test_knn_includes_self_and_ignores_padding():
+    xs = torch.rand(2, 20, 4)
+    mask = torch.ones(2, 20, dtype=torch.bool)
+    mask[1, 12:] = False
+    idx, d2, valid = knn_graph(xs, 8, mask)
+    assert idx.shape == (2, 20, 9)
+    assert (idx[:, :, 0] == torch.arange(20)).all()
+    assert (d2[:, :, 0] == 0).all()
+    assert not (valid[1, :12] & (idx[1, :12] >= 12)).any()
+    assert not valid[1, 12:].any()
+
+
+def test_proposition_1_full_spectrum_equals_solve_and_minimises_objective():
+    torch.manual_seed(0)
+    xs = torch.rand(1, 80, 4, dtype=torch.float64)
+    m = xs[..., 2:] - xs[..., :2]
+    eta = 7.0
+    lap = graph_laplacian(xs)
+    big_l = lap.to_dense()[0]
+    lam, u = laplacian_eigenpairs(lap, 80, method="dense")
+    s_eig = spectral_smooth(m, lam, u, eta)
+    s_direct = torch.linalg.solve(torch.eye(80, dtype=torch.float64) + eta * big_l, m[0])
+    s_cg = solve_smooth(m, lap, eta, tol=1e-12)
+    torch.testing.assert_close(s_eig[0], s_direct, atol=1e-10, rtol=0)
+    torch.testing.assert_close(s_cg[0], s_direct, atol=1e-9, rtol=0)
+
+    def objective(s):  # Eq. (2): ||s - m||^2 + eta * tr(s^T L s)
+        return ((s - m[0]) ** 2).sum() + eta * torch.trace(s.T @ big_l @ s)
+
+    best = objective(s_eig[0])
+    for scale in (1e-1, 1e-3):
+        for _ in range(5):
+            assert objective(s_eig[0] + scale * torch.randn_like(s_direct)) > best
+
+
+def test_spectral_smooth_eta_batched_and_gradients():
+    xs = torch.rand(2, 100, 4, dtype=torch.float64)
+    lam, u = laplacian_eigs(xs, 16)
+    f = torch.randn(2, 100, 3, dtype=torch.float64, requires_grad=True)
+    eta = torch.tensor(5.0, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, e: spectral_smooth(f, lam, u, e), (f, eta))
+    per_item = spectral_smooth(f, lam, u, torch.tensor([1.0, 5.0], dtype=torch.float64))
+    torch.testing.assert_close(per_item[1], spectral_smooth(f[1:], lam[1:], u[1:], 5.0)[0])
+
+
+def test_solve_variant_gradcheck_including_eta():
+    xs = torch.rand(2, 25, 4, dtype=torch.float64)
+    lap = graph_laplacian(xs)
+    f = torch.randn(2, 25, 2, dtype=torch.float64, requires_grad=True)
+    eta = torch.tensor(3.0, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, e: solve_smooth(f, lap, e, tol=1e-13), (f, eta))
+
+
+def test_padded_batch_eigenpairs_equal_alone():
+    xs = torch.rand(2, 700, 4, dtype=torch.float64)
+    mask = torch.ones(2, 700, dtype=torch.bool)
+    mask[1, 450:] = False
+    xs[1, 450:] = float("nan")
+    lam, u = laplacian_eigs(xs, 24, mask=mask)
+    lam1, u1 = laplacian_eigs(xs[1:, :450], 24)
+    torch.testing.assert_close(lam[1], lam1[0], atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u[1, :450]), _projector(u1[0]), atol=1e-5, rtol=0)
+    assert (u[1, 450:] == 0).all()
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 9, 20])
+def test_small_n_gives_fewer_pairs(n):
+    xs = torch.rand(1, n, 4)
+    lam, u = laplacian_eigs(xs, k_e=32)
+    assert lam.shape == (1, 32) and u.shape == (1, n, 32)
+    assert torch.isfinite(lam).all() and torch.isfinite(u).all()
+    if n:
+        assert (u[0, :, n:] == 0).all()
+        torch.testing.assert_close(u[0, :, :n].T @ u[0, :, :n], torch.eye(n), atol=1e-5, rtol=0)
+
+
+def test_degenerate_inputs_are_finite():
+    same_points = torch.zeros(1, 50, 4)
+    same_motion = torch.rand(1, 50, 4)
+    same_motion[..., 2:] = same_motion[..., :2] + 0.1
+    for xs in (same_points, same_motion):
+        lam, u = laplacian_eigs(xs, 16)
+        assert torch.isfinite(lam).all() and torch.isfinite(u).all()
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match=r"\(B, N, 4\)"):
+        laplacian_eigs(torch.rand(1, 10, 3))
+    with pytest.raises(ValueError, match="floating"):
+        laplacian_eigs(torch.ones(1, 10, 4, dtype=torch.long))
+    xs = torch.rand(1, 10, 4)
+    xs[0, 3, 1] = float("nan")
+    xs[0, 7, 0] = float("inf")
+    with pytest.raises(ValueError, match="2 row"):
+        laplacian_eigs(xs)
+    with pytest.raises(ValueError, match="mask"):
+        laplacian_eigs(torch.rand(1, 10, 4), mask=torch.ones(1, 9, dtype=torch.bool))
+    with pytest.raises(ValueError, match="shapes do not agree"):
+        spectral_smooth(torch.rand(1, 10, 2), torch.rand(1, 4), torch.rand(1, 11, 4), 1.0)

@@ -1,0 +1,196 @@
+"""LMCNet against the authors' reference, and its properties."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lmc_kornia import LMCNet
+from lmc_kornia.layers import CRLayer, LCLayer, Smoother
+from lmc_kornia.graph import graph_laplacian, laplacian_eigs
+
+# Absolute 1e-4 is below the float32 noise of the reference itself: our float64 model
+# differs from the float32 reference logits (|logit| up to 36) by 2.5e-4, and a 1e-7
+# relative perturbation of xs moves them by 1.4e-4. We compare with atol = rtol = 1e-4.
+TOL = dict(atol=1e-4, rtol=1e-4)
+
+
+def _ref(reference_dir):
+    d = np.load(reference_dir / "reference_io.npz")
+    return {k: torch.from_numpy(v)[None] for k, v in d.items()}
+
+
+@pytest.mark.parametrize(
+    "name,key,params",
+    [
+        ("official_geom_only_random_checkpoint.pth", "logits_geom_only", 925_513),
+        ("official_full_random_checkpoint.pth", "logits_full", 976_585),
+    ],
+)
+def test_official_checkpoints_reproduce_reference_logits(reference_dir, name, key, params):
+    ref = _ref(reference_dir)
+    net = LMCNet.from_official_checkpoint(reference_dir / name)
+    assert sum(p.numel() for p in net.parameters()) == params
+    assert not net.training
+    feats = {}
+    if net.conf["image_feats_dim"]:
+        assert net.conf["image_feats_dim"] == 134 and net.conf["geom_feats_dim"] == 2
+        feats = {"image_feats": ref["image_feats"], "geom_feats": ref["geom_feats"]}
+    with torch.no_grad():
+        given = net(ref["xs"], eigvals=ref["eig_val"], eigvecs=ref["eig_vec"], **feats)
+        on_the_fly = net(ref["xs"], **feats)
+    torch.testing.assert_close(given[0], ref[key][0], **TOL)
+    torch.testing.assert_close(on_the_fly[0], ref[key][0], **TOL)
+
+
+def test_official_loader_rejects_other_files(tmp_path, reference_dir):
+    torch.save({"state_dict": {}}, tmp_path / "x.pth")
+    with pytest.raises(ValueError, match="network_state_dict"):
+        LMCNet.from_official_checkpoint(tmp_path / "x.pth")
+    ck = torch.load(reference_dir / "official_geom_only_random_checkpoint.pth", weights_only=True)
+    del ck["network_state_dict"]["lmcblock_list.0.cr0.eta"]
+    with pytest.raises(ValueError, match="missing"):
+        LMCNet.from_official_checkpoint(ck)
+
+
+def _small_net(**kw):
+    torch.manual_seed(0)
+    return LMCNet(channels=16, clusters=8, num_blocks=2, k_e=8, **kw).eval()
+
+
+def test_permutation_equivariance():
+    net = _small_net()
+    xs = torch.rand(1, 150, 4, dtype=torch.float64)
+    net = net.double()
+    perm = torch.randperm(150)
+    with torch.no_grad():
+        out = net(xs)
+        out_p = net(xs[:, perm])
+    torch.testing.assert_close(out_p, out[:, perm], atol=1e-8, rtol=1e-8)
+
+
+@pytest.mark.parametrize("spectral", ["eig", "solve"])
+def test_padded_batch_equals_items_alone(spectral, dtype):
+    net = _small_net(spectral=spectral).to(dtype)
+    sizes = [120, 60, 5]
+    n = max(sizes)
+    xs = torch.full((3, n, 4), float("nan"), dtype=dtype)
+    mask = torch.zeros(3, n, dtype=torch.bool)
+    items = []
+    for i, s in enumerate(sizes):
+        items.append(torch.rand(1, s, 4, dtype=dtype))
+        xs[i, :s] = items[-1][0]
+        mask[i, :s] = True
+    with torch.no_grad():
+        batched = net(xs, mask=mask)
+        assert torch.isfinite(batched).all()
+        assert (batched[~mask] == 0).all()
+        for i, s in enumerate(sizes):
+            alone = net(items[i])
+            # the CG solve stops at a relative residual of 1e-8, batched or not
+            tol = 1e-4 if dtype == torch.float32 else (1e-9 if spectral == "eig" else 1e-6)
+            torch.testing.assert_close(batched[i, :s], alone[0], atol=tol, rtol=tol)
+
+
+def test_float32_and_float64_agree():
+    net = _small_net()
+    xs = torch.rand(2, 200, 4, dtype=torch.float64)
+    with torch.no_grad():
+        a = net.double()(xs)
+        b = net.float()(xs.float())
+    torch.testing.assert_close(b.double(), a, atol=1e-3, rtol=1e-3)
+
+
+def test_eta_receives_gradients_and_training_step_is_finite():
+    net = _small_net().train()
+    xs = torch.rand(2, 100, 4)
+    net(xs).sum().backward()
+    etas = [p for k, p in net.named_parameters() if k.endswith(".eta")]
+    assert len(etas) == 4
+    assert all(p.grad is not None and p.grad.abs().item() > 0 for p in etas)
+
+
+def test_cr_and_lc_layers_gradcheck():
+    torch.manual_seed(0)
+    xs = torch.rand(1, 20, 4, dtype=torch.float64)
+    lam, u = laplacian_eigs(xs, 6)
+    lap = graph_laplacian(xs)
+    cr = CRLayer(4).double().eval()
+    f = torch.randn(1, 4, 20, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: cr(f, Smoother(lam, u)), (f,))
+    cr_solve = lambda f: cr(f, Smoother(laplacian=lap))  # noqa: E731
+    assert torch.autograd.gradcheck(cr_solve, (f,), atol=1e-5)
+    eta = cr.eta
+    cr.eta.data = cr.eta.data.double()
+    assert torch.autograd.gradcheck(lambda e: CRLayerEta(cr, e)(f.detach(), Smoother(lam, u)), (eta,))
+    lc = LCLayer(4, 3).double().eval()
+    assert torch.autograd.gradcheck(lambda f: lc(f, lap.knn_idx[..., :8], lap.knn_valid[..., :8]), (f,))
+
+
+class CRLayerEta:
+    """A CR-Layer evaluated at a given η (to gradcheck in η)."""
+
+    def __init__(self, layer: CRLayer, eta: torch.Tensor) -> None:
+        self.layer, self.eta = layer, eta
+
+    def __call__(self, x, smoother):
+        return self.layer.filter(smoother(x, self.eta.reshape(())) - x, None)
+
+
+@pytest.mark.parametrize("use_lc,use_cr", [(False, False), (False, True), (True, False)])
+def test_ablations_build_and_run(use_lc, use_cr):
+    net = _small_net(use_lc=use_lc, use_cr=use_cr)
+    full = _small_net()
+    with torch.no_grad():
+        out = net(torch.rand(1, 50, 4))
+    assert out.shape == (1, 50) and torch.isfinite(out).all()
+    n_ablated = sum(p.numel() for p in net.parameters())
+    n_full = sum(p.numel() for p in full.parameters())
+    assert 0.5 < n_ablated / n_full < 2.0
+    assert any(k.endswith(".eta") for k, _ in net.named_parameters()) == use_cr
+
+
+def test_any_number_of_blocks_and_k_e():
+    net = LMCNet(num_blocks=1, k_e=4, channels=8, clusters=4).eval()
+    with torch.no_grad():
+        assert net(torch.rand(1, 30, 4)).shape == (1, 30)
+
+
+@pytest.mark.parametrize("n", [0, 1, 3, 8, 9])
+def test_small_and_empty_inputs(n):
+    net = _small_net()
+    with torch.no_grad():
+        out = net(torch.rand(2, n, 4))
+    assert out.shape == (2, n) and torch.isfinite(out).all()
+
+
+def test_degenerate_inputs_give_finite_logits():
+    net = _small_net()
+    same = torch.zeros(1, 40, 4)
+    motion = torch.rand(1, 40, 4)
+    motion[..., 2:] = motion[..., :2] + 0.3
+    with torch.no_grad():
+        for xs in (same, motion):
+            assert torch.isfinite(net(xs)).all()
+
+
+def test_bad_inputs_raise_clear_errors():
+    net = _small_net()
+    with pytest.raises(ValueError, match=r"xs must have shape \(B, N, 4\)"):
+        net(torch.rand(10, 4))
+    with pytest.raises(ValueError, match="floating"):
+        net(torch.zeros(1, 10, 4, dtype=torch.int32))
+    bad = torch.rand(1, 10, 4)
+    bad[0, 2] = float("nan")
+    with pytest.raises(ValueError, match="1 row"):
+        net(bad)
+    with pytest.raises(ValueError, match="do not pass image_feats"):
+        net(torch.rand(1, 10, 4), image_feats=torch.rand(1, 10, 134))
+    with pytest.raises(ValueError, match="eigvals/eigvecs"):
+        net(torch.rand(1, 10, 4), eigvals=torch.rand(1, 8), eigvecs=torch.rand(1, 9, 8))
+    with pytest.raises(ValueError, match="unknown LMCNet options"):
+        LMCNet(k_eig=3)
+    full = LMCNet(image_feats_dim=134, geom_feats_dim=2, channels=8, clusters=4, num_blocks=1)
+    with pytest.raises(ValueError, match="image_feats must have 134 channels"):
+        full(torch.rand(1, 10, 4), image_feats=torch.rand(1, 10, 100), geom_feats=torch.rand(1, 10, 2))
