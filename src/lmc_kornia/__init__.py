@@ -3,11 +3,13 @@
 from lmc_kornia.graph import knn_graph, laplacian_eigs, spectral_smooth
 from lmc_kornia.lmf import LaplacianMotionFitting, laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
+from lmc_kornia.refiner import LMCRefiner
 
 __version__ = "0.1.0"
 
 __all__ = [
     "LMCNet",
+    "LMCRefiner",
     "LaplacianMotionFitting",
     "knn_graph",
     "laplacian_eigs",

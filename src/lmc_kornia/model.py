@@ -150,7 +150,7 @@ class LMCNet(nn.Module):
     @property
     def etas(self) -> dict[str, float]:
         """The learnable η of every CR-Layer, by parameter name."""
-        return {k: float(v) for k, v in self.named_parameters() if k.endswith(".eta")}
+        return {k: float(v.detach()) for k, v in self.named_parameters() if k.endswith(".eta")}
 
     def graph_inputs(
         self, xs: Tensor, mask: Tensor | None = None

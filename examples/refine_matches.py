@@ -1,0 +1,156 @@
+"""Refine real matches with LMCRefiner, then estimate the relative pose with RANSAC.
+
+On one pair of ``nerf_fox_a`` (``../shared/data`` beside the checkout, or ``--data``):
+SIFT + kornia ``DescriptorMatcher("nn")`` (raw nearest-neighbour putatives, as LMCNet is
+trained on), ``LMCRefiner``, then ``cv2.findEssentialMat`` (RANSAC) on the kept matches.
+Prints how many matches were kept and the pose error against the ground truth, and writes
+a PNG of the matches coloured by inlier probability (green = inlier, red = outlier).
+
+``--matcher loftr`` runs kornia ``LoFTR(pretrained=None)`` and ``--matcher lightglue`` a
+kornia ``LightGlue`` with random weights instead (no weights can be downloaded offline):
+they prove the plumbing of LoFTR's flat outputs and of LightGlue's scores, not accuracy.
+
+Usage::
+
+    python examples/refine_matches.py --weights outputs/train/<run>/lmc_refiner.pt
+    python examples/refine_matches.py --matcher loftr --out loftr.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import kornia.feature as KF
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from lmc_kornia import LMCRefiner  # noqa: E402
+from lmc_kornia.metrics import pose_error_deg  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def read_pair(data: Path, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Images (gray uint8), K0, K1 and T_0to1 of line ``index`` of ``nerf_fox_a/pairs_with_gt.txt``."""
+    folder = data / "nerf_fox_a"
+    line = (folder / "pairs_with_gt.txt").read_text().splitlines()[index].split()
+    im0 = cv2.imread(str(folder / line[0]), cv2.IMREAD_GRAYSCALE)
+    im1 = cv2.imread(str(folder / line[1]), cv2.IMREAD_GRAYSCALE)
+    if im0 is None or im1 is None:
+        raise FileNotFoundError(f"cannot read {line[0]} or {line[1]} in {folder}")
+    vals = np.array(line[4:], dtype=np.float64)
+    return im0, im1, vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:34].reshape(4, 4)
+
+
+def resize(im: np.ndarray, k: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+    s = long_side / max(im.shape)
+    im = cv2.resize(im, (round(im.shape[1] * s), round(im.shape[0] * s)), interpolation=cv2.INTER_AREA)
+    k = k.copy()
+    k[:2] *= s
+    return im, k
+
+
+def sift_nn_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tensor]:
+    sift = cv2.SIFT_create(nfeatures=2000, contrastThreshold=1e-5)
+    kp0, d0 = sift.detectAndCompute(im0, None)
+    kp1, d1 = sift.detectAndCompute(im1, None)
+    _, idx = KF.DescriptorMatcher("nn")(torch.from_numpy(d0), torch.from_numpy(d1))
+    p0 = torch.tensor([k.pt for k in kp0], dtype=torch.float32)
+    p1 = torch.tensor([k.pt for k in kp1], dtype=torch.float32)
+    return {"keypoints0": p0[idx[:, 0]], "keypoints1": p1[idx[:, 1]]}
+
+
+def loftr_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tensor]:
+    def t(im: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(im).float()[None, None] / 255.0
+
+    loftr = KF.LoFTR(pretrained=None).eval()
+    with torch.no_grad():
+        return loftr({"image0": t(im0), "image1": t(im1)})
+
+
+def lightglue_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tensor]:
+    sift = cv2.SIFT_create(nfeatures=1000)
+    kp0, d0 = sift.detectAndCompute(im0, None)
+    kp1, d1 = sift.detectAndCompute(im1, None)
+    lg = KF.LightGlue(None, input_dim=128, filter_threshold=0.0).eval()
+    p0 = torch.tensor([k.pt for k in kp0], dtype=torch.float32)[None]
+    p1 = torch.tensor([k.pt for k in kp1], dtype=torch.float32)[None]
+    feats = {
+        "image0": {"keypoints": p0, "descriptors": torch.from_numpy(d0)[None],
+                   "image_size": torch.tensor([[im0.shape[1], im0.shape[0]]])},  # LightGlue's (W, H)
+        "image1": {"keypoints": p1, "descriptors": torch.from_numpy(d1)[None],
+                   "image_size": torch.tensor([[im1.shape[1], im1.shape[0]]])},
+    }
+    with torch.no_grad():
+        out = lg(feats)
+    m = out["matches"][0]
+    return {"keypoints0": p0[0, m[:, 0]], "keypoints1": p1[0, m[:, 1]], "confidence": out["scores"][0]}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, default=Path(os.environ.get("LMC_KORNIA_DATA", ROOT.parent / "shared" / "data")))
+    p.add_argument("--pair", type=int, default=0, help="line of nerf_fox_a/pairs_with_gt.txt")
+    p.add_argument("--weights", default=None, help="LMCRefiner checkpoint (name or path); random weights if omitted")
+    p.add_argument("--matcher", choices=["sift", "loftr", "lightglue"], default="sift")
+    p.add_argument("--long-side", type=int, default=960)
+    p.add_argument("--out", type=Path, default=Path("refined_matches.png"))
+    args = p.parse_args()
+
+    im0, im1, k0, k1, t01 = read_pair(args.data, args.pair)
+    long_side = min(args.long_side, 640) if args.matcher == "loftr" else args.long_side
+    im0, k0 = resize(im0, k0, long_side)
+    im1, k1 = resize(im1, k1, long_side)
+    matches = {"sift": sift_nn_matches, "loftr": loftr_matches, "lightglue": lightglue_matches}[args.matcher](im0, im1)
+    refiner = LMCRefiner.from_pretrained(args.weights) if args.weights else LMCRefiner()
+    data = {**matches, "K0": torch.from_numpy(k0).float()[None], "K1": torch.from_numpy(k1).float()[None]}
+    with torch.no_grad():
+        out = refiner(data)
+    kept = out["inliers"].numpy()
+    x0, x1 = out["keypoints0"].double().numpy(), out["keypoints1"].double().numpy()
+    print(f"{args.matcher}: {len(kept)} putative matches, LMCRefiner kept {int(kept.sum())}")
+
+    r_gt, t_gt = torch.from_numpy(t01[:3, :3])[None], torch.from_numpy(t01[:3, 3])[None]
+    for name, sel in (("all putatives", np.ones_like(kept)), ("LMCRefiner inliers", kept)):
+        if sel.sum() < 5:
+            print(f"RANSAC on {name}: fewer than 5 matches, no pose")
+            continue
+        n0 = cv2.undistortPoints(x0[sel][:, None], k0, None)[:, 0]
+        n1 = cv2.undistortPoints(x1[sel][:, None], k1, None)[:, 0]
+        e, inl = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1.0 / k0[0, 0])
+        if e is None or e.shape != (3, 3):
+            print(f"RANSAC on {name}: failed")
+            continue
+        _, r, t, _ = cv2.recoverPose(e, n0, n1, np.eye(3), mask=inl)
+        err = pose_error_deg(torch.from_numpy(r)[None], torch.from_numpy(t.ravel())[None], r_gt, t_gt)
+        print(f"RANSAC on {name}: {int(inl.sum())} inliers, pose error max(R, t) = {float(err):.2f} deg")
+
+    probs = out["inlier_probs"].numpy()
+    h = max(im0.shape[0], im1.shape[0])
+    canvas = np.zeros((h, im0.shape[1] + im1.shape[1]), dtype=np.uint8)
+    canvas[: im0.shape[0], : im0.shape[1]] = im0
+    canvas[: im1.shape[0], im0.shape[1]:] = im1
+    fig, ax = plt.subplots(figsize=(12, 12 * h / canvas.shape[1]))
+    ax.imshow(canvas, cmap="gray")
+    colours = plt.get_cmap("RdYlGn")(probs)
+    for i in np.argsort(probs):
+        ax.plot([x0[i, 0], x1[i, 0] + im0.shape[1]], [x0[i, 1], x1[i, 1]], color=colours[i], lw=0.6,
+                alpha=0.3 + 0.7 * probs[i])
+    ax.set_axis_off()
+    ax.set_title(f"{args.matcher} + LMCRefiner: {int(kept.sum())}/{len(kept)} kept (colour = inlier probability)")
+    fig.savefig(args.out, dpi=100, bbox_inches="tight")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,12 @@
+# Synthetic two-view pairs (lmc_kornia.data.synthetic): the embedded default, no download
+_target_: lmc_kornia.data.SyntheticDataModule
+batch_size: 8
+num_workers: 0
+val_size: 32
+seed: 0
+mode: static             # "dynamic": moving objects over a static background (DETRAC setting)
+n_range: [300, 1000]
+outlier_ratio: [0.7, 0.95]
+structured_fraction: 0.15
+features: false          # simulate SIFT attributes and build LMCNet-F features
+eig: null                # e.g. {k_e: 32}: compute eigenpairs in the data workers

@@ -1,0 +1,125 @@
+"""Relative-pose metrics: pose error, exact AUC and OANet's histogram mAP, as torchmetrics.
+
+- ``pose error = max(R_err, t_err)`` in degrees, the translation direction compared up to
+  sign (an essential matrix fixes t only up to sign).
+- ``AUC@τ``: area under the recall-vs-error curve up to τ, divided by τ (exact trapezoid
+  over the sorted errors, as SuperGlue and glue-factory report it).
+- ``mAP@τ`` (OANet/LMCNet tables): the mean of the accuracies ``P(err < s)`` for
+  ``s = 5, 10, ..., τ``; reported under its own name since it is not the AUC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from kornia.geometry.epipolar import motion_from_essential_choose_solution
+from torch import Tensor
+from torchmetrics import Metric
+
+from lmc_kornia.losses import weighted_eight_point
+
+
+def rotation_error_deg(r_est: Tensor, r_gt: Tensor) -> Tensor:
+    """Angle of ``R_estᵀ R_gt`` in degrees: :math:`(B, 3, 3)` x2 → :math:`(B,)`."""
+    cos = ((r_est.transpose(1, 2) @ r_gt).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+
+
+def translation_error_deg(t_est: Tensor, t_gt: Tensor) -> Tensor:
+    """Angle between translation directions up to sign, degrees: :math:`(B, 3)` x2 → :math:`(B,)`."""
+    t_est, t_gt = t_est.reshape(-1, 3), t_gt.reshape(-1, 3)
+    cos = (t_est * t_gt).sum(-1).abs() / (t_est.norm(dim=-1) * t_gt.norm(dim=-1)).clamp_min(1e-12)
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+
+
+def pose_error_deg(r_est: Tensor, t_est: Tensor, r_gt: Tensor, t_gt: Tensor) -> Tensor:
+    """``max(R_err, t_err)`` in degrees, :math:`(B,)`."""
+    return torch.maximum(rotation_error_deg(r_est, r_gt), translation_error_deg(t_est, t_gt))
+
+
+def pose_auc(errors: Sequence[float] | np.ndarray, thresholds: Sequence[float] = (5, 10, 20)) -> list[float]:
+    """Exact area under the cumulative error curve up to each threshold, normalised to [0, 1].
+
+    The recall curve joins ``(0, 0)`` and ``(e_i, i / n)`` for the sorted errors and stays flat
+    from the last error below τ up to τ (the convention of SuperGlue and glue-factory).
+
+    Args:
+        errors: pose errors in degrees (``inf`` for failures).
+        thresholds: τ values in degrees.
+    """
+    err = np.sort(np.asarray(errors, dtype=np.float64))
+    if err.size == 0:
+        return [0.0 for _ in thresholds]
+    recall = np.arange(1, err.size + 1) / err.size
+    err = np.concatenate([[0.0], err])
+    recall = np.concatenate([[0.0], recall])
+    out = []
+    for t in thresholds:
+        last = int(np.searchsorted(err, t, side="left"))
+        x = np.concatenate([err[:last], [t]])
+        y = np.concatenate([recall[:last], [recall[last - 1]]])
+        out.append(float(np.trapezoid(y, x) / t))
+    return out
+
+
+def pose_map(errors: Sequence[float] | np.ndarray, thresholds: Sequence[float] = (5, 10, 20)) -> list[float]:
+    """OANet's mAP@τ: mean accuracy over the 5°-spaced thresholds up to τ."""
+    err = np.asarray(errors, dtype=np.float64)
+    if err.size == 0:
+        return [0.0 for _ in thresholds]
+    out = []
+    for t in thresholds:
+        steps = np.arange(5, t + 1e-9, 5)
+        out.append(float(np.mean([(err < s).mean() for s in steps])))
+    return out
+
+
+def pose_from_weights(xs: Tensor, weights: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Relative pose from the weighted 8-point essential matrix (no RANSAC; fast validation).
+
+    Args:
+        xs: :math:`(B, N, 4)` correspondences in normalised camera coordinates.
+        weights: :math:`(B, N)`, e.g. ``relu(tanh(logits))`` or LMF's inliers as floats.
+
+    Returns:
+        ``R`` :math:`(B, 3, 3)`, ``t`` :math:`(B, 3)` and ``ok`` :math:`(B,)`.
+    """
+    w = weights if mask is None else weights * mask.to(weights.dtype)
+    with torch.no_grad():
+        e, ok = weighted_eight_point(xs[..., :2], xs[..., 2:], w)
+        eye = torch.eye(3, dtype=xs.dtype, device=xs.device).expand(xs.shape[0], 3, 3)
+        sel = w > 0
+        r, t, _, _ = motion_from_essential_choose_solution(
+            torch.where(ok[:, None, None], e, eye), eye, eye, xs[..., :2], xs[..., 2:], mask=sel
+        )
+    return r, t.reshape(-1, 3), ok
+
+
+class PoseAUC(Metric):
+    """Accumulates pose errors; ``compute()`` gives ``{"auc@5": ..., "map@5": ..., ...}``.
+
+    ``update(r_est (B,3,3), t_est (B,3), r_gt (B,3,3), t_gt (B,3), ok (B,) bool)``: failed
+    estimates (``ok`` false) count as an infinite error.
+    """
+
+    full_state_update = False
+
+    def __init__(self, thresholds: Sequence[float] = (5, 10, 20), **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.thresholds = tuple(thresholds)
+        self.add_state("errors", default=[], dist_reduce_fx="cat")
+
+    def update(self, r_est: Tensor, t_est: Tensor, r_gt: Tensor, t_gt: Tensor, ok: Tensor) -> None:
+        err = pose_error_deg(r_est.double(), t_est.double(), r_gt.double(), t_gt.double())
+        self.errors.append(torch.where(ok, err, torch.full_like(err, float("inf"))))
+
+    def compute(self) -> dict[str, Tensor]:
+        errs = torch.cat(self.errors).cpu().numpy() if self.errors else np.zeros(0)
+        out = {}
+        for t, v in zip(self.thresholds, pose_auc(errs, self.thresholds), strict=True):
+            out[f"auc@{t:g}"] = torch.tensor(v)
+        for t, v in zip(self.thresholds, pose_map(errs, self.thresholds), strict=True):
+            out[f"map@{t:g}"] = torch.tensor(v)
+        return out

@@ -1,0 +1,334 @@
+"""LMCRefiner: LMCNet as a drop-in after kornia's matchers (LoFTR, LocalFeatureMatcher, LightGlue).
+
+It takes the flat dict a kornia matcher returns (``keypoints0``/``keypoints1`` :math:`(NC, 2)`
+in pixels, ``batch_indexes`` :math:`(NC,)`, ...) and returns the same dict, every input key
+unchanged, plus ``inlier_logits``, ``inlier_probs`` and ``inliers`` :math:`(NC,)`.
+
+Coordinates are normalised before the network, the way the checkpoint was trained
+(``normalization`` in its config):
+
+- ``"intrinsics"``: ``K^{-1}`` with ``K0``/``K1`` :math:`(B, 3, 3)`: the relative-pose
+  setting of YFCC100M/SUN3D (LMCNet's main models);
+- ``"image"``: ``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``: the dynamic-scene
+  setting (DETRAC), or any pair without intrinsics.
+
+Giving the other kind than the checkpoint expects works but warns, since the model then
+sees coordinates of another scale than it was trained on.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from lmc_kornia.checks import check_finite_rows, check_mask
+from lmc_kornia.model import LMCNet
+from lmc_kornia.normalization import NORMALIZATIONS, normalize_with_image_size, normalize_with_intrinsics
+
+FORMAT_VERSION = 1
+
+#: Named weights: ``name -> [primary url, mirror]``. Files are looked up first in the
+#: package's ``weights/`` folder, then in ``$LMC_KORNIA_WEIGHTS``, then downloaded.
+urls: dict[str, list[str]] = {}
+
+
+def known_weights() -> list[str]:
+    """Names accepted by :meth:`LMCRefiner.from_pretrained` (shipped files and ``urls``)."""
+    names = set(urls)
+    pkg = resources.files("lmc_kornia") / "weights"
+    if pkg.is_dir():
+        names |= {p.name.removesuffix(".pt") for p in pkg.iterdir() if p.name.endswith(".pt")}
+    return sorted(names)
+
+
+def _resolve(name_or_path: str | os.PathLike) -> Path | str:
+    path = Path(name_or_path)
+    if path.suffix or path.exists() or os.sep in str(name_or_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"no checkpoint file at {path}")
+        return path
+    name = str(name_or_path)
+    pkg = resources.files("lmc_kornia") / "weights" / f"{name}.pt"
+    if pkg.is_file():
+        return Path(str(pkg))
+    env = os.environ.get("LMC_KORNIA_WEIGHTS")
+    if env and (Path(env) / f"{name}.pt").is_file():
+        return Path(env) / f"{name}.pt"
+    if name in urls:
+        return urls[name][0]
+    raise ValueError(f"unknown pretrained weights {name!r}; known names: {known_weights()} (or pass a file path)")
+
+
+def _as_hw(hw: Any, b: int, name: str, device: torch.device) -> Tensor:
+    t = torch.as_tensor(hw, dtype=torch.float64, device=device)
+    if t.shape == (2,):
+        t = t.expand(b, 2)
+    if t.shape != (b, 2):
+        raise ValueError(f"{name} must be (H, W) or (B, 2) image sizes as (H, W), got shape {tuple(t.shape)}")
+    return t
+
+
+class LMCRefiner(nn.Module):
+    """Scores kornia matches with LMCNet.
+
+    Args:
+        pretrained: None (random weights), a known name (:func:`known_weights`) or a path to a
+            checkpoint in our format or the authors'.
+        threshold: inlier threshold on ``sigmoid(logit)`` (0.95 as the reference).
+        normalization: ``"intrinsics"`` or ``"image"`` (see the module docstring); a loaded
+            checkpoint's own value wins.
+        **model_conf: :class:`~lmc_kornia.model.LMCNet` options (ignored with ``pretrained``).
+
+    Example:
+        >>> refiner = LMCRefiner(threshold=0.9, normalization="image").eval()
+        >>> out = refiner({"keypoints0": torch.rand(100, 2) * 400, "keypoints1": torch.rand(100, 2) * 400,
+        ...                "hw0": (480, 640), "hw1": (480, 640)})
+        >>> out["inlier_probs"].shape
+        torch.Size([100])
+    """
+
+    def __init__(
+        self,
+        pretrained: str | os.PathLike | None = None,
+        threshold: float = 0.95,
+        normalization: str = "intrinsics",
+        **model_conf: Any,
+    ) -> None:
+        super().__init__()
+        if normalization not in NORMALIZATIONS:
+            raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
+        self.threshold = float(threshold)
+        self.normalization = normalization
+        self.meta: dict[str, Any] = {}
+        if pretrained is None:
+            self.net = LMCNet(**model_conf)
+        else:
+            other = type(self).from_pretrained(pretrained)
+            self.net, self.normalization, self.meta = other.net, other.normalization, other.meta
+        self.eval()
+
+    # ------------------------------------------------------------------ weights
+    @classmethod
+    def from_pretrained(cls, name_or_path: str | os.PathLike, map_location: str | torch.device = "cpu") -> LMCRefiner:
+        """Load a named weight, our plain checkpoint or the authors' checkpoint; strict.
+
+        Raises:
+            ValueError: unknown name (the message lists the known ones), a file of neither
+                format, or weights that do not fit the recorded architecture.
+        """
+        src = _resolve(name_or_path)
+        if isinstance(src, str):
+            ckpt = torch.hub.load_state_dict_from_url(src, map_location=map_location, weights_only=True)
+        else:
+            ckpt = torch.load(src, map_location=map_location, weights_only=True)
+        return cls.from_checkpoint_dict(ckpt, source=str(src))
+
+    @classmethod
+    def from_checkpoint_dict(cls, ckpt: Mapping[str, Any], source: str = "<dict>") -> LMCRefiner:
+        """Build from an in-memory checkpoint of our format or the authors'."""
+        if not isinstance(ckpt, Mapping):
+            raise ValueError(f"{source}: a checkpoint must be a dict, got {type(ckpt).__name__}")
+        if "network_state_dict" in ckpt:
+            ref = cls.__new__(cls)
+            nn.Module.__init__(ref)
+            ref.net = LMCNet.from_official_checkpoint(ckpt)
+            ref.threshold, ref.normalization = 0.95, "intrinsics"
+            ref.meta = {"source": source, "format": "official"}
+            return ref.eval()
+        if not {"config", "state_dict"} <= set(ckpt):
+            raise ValueError(f"{source}: not an lmc_kornia checkpoint (needs 'config' and 'state_dict' keys)")
+        cfg = ckpt["config"]
+        if int(cfg.get("format_version", FORMAT_VERSION)) > FORMAT_VERSION:
+            raise ValueError(f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}")
+        ref = cls(threshold=cfg.get("threshold", 0.95), normalization=cfg.get("normalization", "intrinsics"),
+                  **cfg.get("model", {}))
+        try:
+            ref.net.load_state_dict(ckpt["state_dict"], strict=True)
+        except RuntimeError as err:
+            raise ValueError(
+                f"{source}: weights do not fit the recorded architecture {cfg.get('model')}: {err}"
+            ) from err
+        ref.meta = dict(ckpt.get("meta", {}))
+        return ref.eval()
+
+    def checkpoint_dict(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Our plain checkpoint: ``{"config", "state_dict", "meta"}`` with no pickled objects."""
+        from lmc_kornia import __version__
+
+        return {
+            "config": {
+                "format_version": FORMAT_VERSION,
+                "model": dict(self.net.conf),
+                "threshold": self.threshold,
+                "normalization": self.normalization,
+            },
+            "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+            "meta": {"lmc_kornia": __version__, **self.meta, **(meta or {})},
+        }
+
+    def save_pretrained(self, path: str | os.PathLike, meta: Mapping[str, Any] | None = None) -> Path:
+        """Write :meth:`checkpoint_dict` to ``path`` (loadable with ``weights_only=True``)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(self.checkpoint_dict(meta), path)
+        return path
+
+    # ------------------------------------------------------------------ scoring
+    def normalize(
+        self,
+        kpts0: Tensor,
+        kpts1: Tensor,
+        K0: Tensor | None = None,
+        K1: Tensor | None = None,
+        hw0: Any = None,
+        hw1: Any = None,
+    ) -> Tensor:
+        """Pixels :math:`(B, N, 2)` x2 → network input :math:`(B, N, 4)` (see module docstring)."""
+        b = kpts0.shape[0]
+        if (K0 is None) != (K1 is None):
+            raise ValueError("give both K0 and K1 or neither")
+        if K0 is not None and K1 is not None:
+            kind = "intrinsics"
+            K0 = torch.as_tensor(K0, dtype=torch.float64, device=kpts0.device)
+            K1 = torch.as_tensor(K1, dtype=torch.float64, device=kpts0.device)
+            K0 = K0.expand(b, 3, 3) if K0.shape == (3, 3) else K0
+            K1 = K1.expand(b, 3, 3) if K1.shape == (3, 3) else K1
+            n0 = normalize_with_intrinsics(kpts0.double(), K0)
+            n1 = normalize_with_intrinsics(kpts1.double(), K1)
+        elif hw0 is not None and hw1 is not None:
+            kind = "image"
+            n0 = normalize_with_image_size(kpts0.double(), _as_hw(hw0, b, "hw0", kpts0.device))
+            n1 = normalize_with_image_size(kpts1.double(), _as_hw(hw1, b, "hw1", kpts0.device))
+        else:
+            raise ValueError(
+                "LMCRefiner needs intrinsics K0/K1 (B, 3, 3) or image sizes hw0/hw1 as (H, W) "
+                f"to normalise pixel coordinates; this model expects {self.normalization!r}"
+            )
+        if kind != self.normalization:
+            warnings.warn(
+                f"this LMCRefiner was trained with {self.normalization!r} normalisation but got "
+                f"{'K0/K1' if kind == 'intrinsics' else 'hw0/hw1'} ({kind!r}); results may be poor",
+                stacklevel=3,
+            )
+        return torch.cat([n0, n1], -1).to(kpts0.dtype)
+
+    def score(
+        self,
+        kpts0: Tensor,
+        kpts1: Tensor,
+        mask: Tensor | None = None,
+        K0: Tensor | None = None,
+        K1: Tensor | None = None,
+        hw0: Any = None,
+        hw1: Any = None,
+        image_feats: Tensor | None = None,
+        geom_feats: Tensor | None = None,
+    ) -> Tensor:
+        """Inlier logits of padded batches of matches.
+
+        Args:
+            kpts0, kpts1: :math:`(B, N, 2)` pixel coordinates ``(x, y)``.
+            mask: :math:`(B, N)` bool real rows.
+            K0, K1: :math:`(B, 3, 3)` (or (3, 3)) intrinsics, or hw0, hw1: ``(H, W)`` or :math:`(B, 2)`.
+            image_feats, geom_feats: LMCNet-F inputs :math:`(B, N, 134)`, :math:`(B, N, 2)`.
+
+        Returns:
+            :math:`(B, N)` logits (0 on padding). Any N >= 1 works: with fewer than
+            ``knn + 1`` matches every match is a neighbour of every other, with fewer than
+            ``k_e`` the graph keeps as many eigenpairs as matches; N = 0 gives :math:`(B, 0)`.
+        """
+        for name, k in (("kpts0", kpts0), ("kpts1", kpts1)):
+            if not isinstance(k, Tensor) or k.dim() != 3 or k.shape[-1] != 2:
+                shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
+                raise ValueError(f"{name} must have shape (B, N, 2) in pixels, got {shape}")
+            if not k.is_floating_point():
+                raise ValueError(f"{name} must be a floating-point tensor, got {k.dtype}")
+        if kpts0.shape != kpts1.shape:
+            raise ValueError(f"kpts0 and kpts1 must have the same shape, got {tuple(kpts0.shape)} and {tuple(kpts1.shape)}")
+        m = check_mask(mask, kpts0)
+        check_finite_rows(kpts0, m, "kpts0")
+        check_finite_rows(kpts1, m, "kpts1")
+        if kpts0.shape[1] == 0:
+            return kpts0.new_zeros(kpts0.shape[:2])
+        k0 = torch.where(m[..., None], kpts0, torch.zeros_like(kpts0))
+        k1 = torch.where(m[..., None], kpts1, torch.zeros_like(kpts1))
+        xs = self.normalize(k0, k1, K0, K1, hw0, hw1)
+        return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask)
+
+    def probabilities(self, logits: Tensor) -> Tensor:
+        """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
+        return torch.sigmoid(logits.clamp(-10.0, 10.0))
+
+    def forward(self, data: dict[str, Any]) -> dict[str, Any]:
+        """Score a kornia matcher's flat output.
+
+        Args:
+            data: ``keypoints0``, ``keypoints1`` :math:`(NC, 2)` pixels; optional
+                ``batch_indexes`` :math:`(NC,)` (default all 0), ``K0``/``K1``
+                :math:`(B, 3, 3)` or ``hw0``/``hw1`` ``(H, W)`` / :math:`(B, 2)`, and for
+                LMCNet-F ``image_feats`` :math:`(NC, 134)`, ``geom_feats`` :math:`(NC, 2)`.
+                Other keys (``confidence``, ``lafs0``, ...) are passed through untouched.
+
+        Returns:
+            a new dict: every input key, plus ``inlier_logits``, ``inlier_probs`` (float)
+            and ``inliers`` (bool), all :math:`(NC,)`, on the input's device.
+        """
+        for key in ("keypoints0", "keypoints1"):
+            if key not in data:
+                raise ValueError(f"LMCRefiner input needs {key!r} (NC, 2); got keys {sorted(data)}")
+        k0, k1 = data["keypoints0"], data["keypoints1"]
+        for key, k in (("keypoints0", k0), ("keypoints1", k1)):
+            if not isinstance(k, Tensor) or k.dim() != 2 or k.shape[-1] != 2:
+                shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
+                raise ValueError(f"{key} must have shape (NC, 2), got {shape}")
+        if k0.shape != k1.shape:
+            raise ValueError(f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}")
+        nc = k0.shape[0]
+        bidx = data.get("batch_indexes")
+        bidx = torch.zeros(nc, dtype=torch.long, device=k0.device) if bidx is None else bidx.long()
+        if bidx.shape != (nc,):
+            raise ValueError(f"batch_indexes must have shape (NC,) = ({nc},), got {tuple(bidx.shape)}")
+        out = dict(data)
+        if nc == 0:
+            out["inlier_logits"] = k0.new_zeros(0)
+            out["inlier_probs"] = k0.new_zeros(0)
+            out["inliers"] = torch.zeros(0, dtype=torch.bool, device=k0.device)
+            return out
+        if bool((bidx < 0).any()):
+            raise ValueError("batch_indexes must be >= 0")
+        b = int(bidx.max()) + 1
+        counts = torch.bincount(bidx, minlength=b)
+        n = int(counts.max())
+        order = torch.argsort(bidx, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        pos = torch.empty_like(bidx)
+        pos[order] = torch.arange(nc, device=k0.device) - starts[bidx[order]]
+        mask = torch.zeros(b, n, dtype=torch.bool, device=k0.device)
+        mask[bidx, pos] = True
+
+        def pad(x: Tensor) -> Tensor:
+            p = x.new_zeros((b, n) + tuple(x.shape[1:]))
+            p[bidx, pos] = x
+            return p
+
+        feats = {}
+        for key in ("image_feats", "geom_feats"):
+            if data.get(key) is not None:
+                feats[key] = pad(data[key])
+        logits = self.score(
+            pad(k0), pad(k1), mask, K0=data.get("K0"), K1=data.get("K1"),
+            hw0=data.get("hw0"), hw1=data.get("hw1"), **feats,
+        )
+        flat = logits[bidx, pos]
+        probs = self.probabilities(flat)
+        out["inlier_logits"] = flat
+        out["inlier_probs"] = probs
+        out["inliers"] = probs > self.threshold
+        return out

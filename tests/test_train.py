@@ -1,0 +1,163 @@
+"""Training: configs, fast_dev_run of every experiment, sweeps, learning, resuming."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from importlib import resources
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+
+from lmc_kornia import LMCRefiner
+from lmc_kornia.data import SyntheticDataModule
+from lmc_kornia.module import LMCLightningModule, step_decay
+from lmc_kornia.train import run
+
+CONF = Path(str(resources.files("lmc_kornia") / "conf"))
+EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+TINY = [
+    "model.channels=16",
+    "model.clusters=8",
+    "model.num_blocks=1",
+    "data.n_range=[60,120]",
+    "data.batch_size=2",
+    "data.val_size=2",
+    "lmf.k_e=16",
+    "trainer.accelerator=cpu",
+]
+
+
+def _compose(overrides, out_dir=None):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("train", overrides=overrides, return_hydra_config=True)
+    if out_dir is not None:
+        with open_dict(cfg):
+            cfg.hydra.runtime.output_dir = str(out_dir)
+        HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def test_every_experiment_is_there():
+    expected = {"ablation_baseline", "ablation_cr", "ablation_full", "ablation_ke16", "ablation_ke32",
+                "ablation_ke64", "ablation_solve", "lmcnet_f"}
+    assert expected <= set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
+    cfg = _compose([f"+experiment={experiment}", "+trainer.fast_dev_run=true", *TINY], tmp_path)
+    assert cfg.task_name == experiment
+    if experiment.startswith("ablation_ke"):
+        assert cfg.model.k_e == int(experiment.removeprefix("ablation_ke"))
+    out = run(cfg)
+    assert out["fast_dev_run"] and out["global_step"] == 1
+
+
+def test_cfg_job_prints_config_in_a_subprocess():
+    res = subprocess.run([sys.executable, "-m", "lmc_kornia.train", "+experiment=ablation_ke16", "--cfg", "job"],
+                         capture_output=True, text=True, timeout=120, check=True)
+    assert "k_e: 16" in res.stdout and "task_name: ablation_ke16" in res.stdout
+
+
+def test_sweep_makes_one_run_directory_per_experiment(tmp_path):
+    cmd = [sys.executable, "-m", "lmc_kornia.train", "-m",
+           "+experiment=ablation_ke16,ablation_ke32,ablation_ke64", "+trainer.fast_dev_run=true",
+           f"hydra.sweep.dir={tmp_path}", *TINY]
+    subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=True)
+    runs = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    assert len(runs) == 3 and all(any(f"ablation_ke{k}" in r for r in runs) for k in (16, 32, 64))
+
+
+def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
+    cfg = _compose([*TINY, "trainer.max_steps=6", "trainer.val_check_interval=3"], tmp_path)
+    summary = run(cfg)
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved["global_step"] == 6 and "f1" in saved["model"] and "f1" in saved["lmf"]
+    assert summary["model"] == saved["model"]
+    ref = LMCRefiner.from_pretrained(tmp_path / "lmc_refiner.pt")
+    assert ref.normalization == "intrinsics" and ref.net.conf["channels"] == 16
+    assert (tmp_path / "csv").is_dir() and (tmp_path / "tensorboard").is_dir()
+
+
+class _Record(L.Callback):
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+        self.start_step: int | None = None
+
+    def on_train_start(self, trainer, module):
+        self.start_step = trainer.global_step
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        self.losses.append(float(outputs["loss"]))
+
+
+def test_a_few_hundred_steps_lower_loss_and_raise_f1():
+    L.seed_everything(0)
+    dm = SyntheticDataModule(batch_size=4, val_size=8, n_range=(150, 300), outlier_ratio=(0.5, 0.8))
+    module = LMCLightningModule(model=dict(channels=32, clusters=16, num_blocks=2, k_e=16),
+                                threshold=0.5, geom_loss_start=10**9)
+    rec = _Record()
+    trainer = L.Trainer(max_steps=250, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, limit_val_batches=2, val_check_interval=250,
+                        check_val_every_n_epoch=None, num_sanity_val_steps=0, callbacks=[rec])
+    trainer.validate(module, datamodule=dm, verbose=False)
+    f1_before = module.last_val["val/f1"]
+    trainer.fit(module, datamodule=dm)
+    trainer.validate(module, datamodule=dm, verbose=False)
+    f1_after = module.last_val["val/f1"]
+    first, last = sum(rec.losses[:20]) / 20, sum(rec.losses[-20:]) / 20
+    assert last < 0.8 * first, (first, last)
+    assert f1_after > f1_before + 0.1, (f1_before, f1_after)
+
+
+def test_killed_run_resumes_at_the_same_global_step(tmp_path):
+    run_dir = tmp_path / "run"
+    base = [sys.executable, "-m", "lmc_kornia.train", f"hydra.run.dir={run_dir}", *TINY, "logger=null",
+            "+callbacks.model_checkpoint.every_n_train_steps=4", "trainer.val_check_interval=1000"]
+    proc = subprocess.Popen([*base, "trainer.max_steps=100000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            if last.is_file():
+                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+                if step >= 8:
+                    break
+            time.sleep(1)
+        else:
+            pytest.fail("no checkpoint with 8 steps within 300 s")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    cfg = _compose([*TINY, "logger=null", f"ckpt_path={last}", f"trainer.max_steps={step + 2}",
+                    "trainer.val_check_interval=1000"], tmp_path / "resumed")
+    rec = _Record()
+    from hydra.utils import instantiate
+
+    module = LMCLightningModule(model=dict(cfg.model), lmf=None)
+    trainer = instantiate(cfg.trainer, callbacks=[rec], logger=False, enable_checkpointing=False)
+    trainer.fit(module, datamodule=instantiate(cfg.data), ckpt_path=str(last))
+    assert rec.start_step == step
+    assert trainer.global_step == step + 2
+
+
+def test_lr_schedule_matches_reference():
+    assert step_decay(199_999, 200_000, 20_000, 0.5, 1e-3, 1e-5) == 1.0
+    assert step_decay(200_000, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(0.5)
+    assert step_decay(239_999, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(0.25)
+    assert step_decay(10**7, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(1e-2)
