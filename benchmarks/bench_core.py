@@ -52,54 +52,57 @@ def _scipy_laplacian(xs: torch.Tensor) -> sp.csr_matrix:
     return (sp.diags(lap.diag[0].numpy()) - adj).tocsr()
 
 
+def _bench_size(net: LMCNet, n: int, repeat: int, device: str) -> dict:
+    it = sample_pair(n, SyntheticConfig(n_range=(n, n)))
+    xs = torch.from_numpy(it["xs"])[None].to(device)
+    lap_sp = _scipy_laplacian(xs.cpu())
+    vals, vecs = laplacian_eigs(xs, 32)
+
+    def sync() -> None:
+        if device == "cuda":
+            torch.cuda.synchronize()
+
+    def a() -> None:
+        laplacian_eigs(xs, 32)
+        sync()
+
+    def b() -> None:
+        eigsh(lap_sp, k=32, which="SA")
+
+    def c() -> None:
+        with torch.no_grad():
+            net(xs, eigvals=vals, eigvecs=vecs)
+        sync()
+
+    def d() -> None:
+        with torch.no_grad():
+            net(xs)
+        sync()
+
+    def e() -> None:
+        laplacian_motion_fitting(xs)
+        sync()
+
+    t = {k: _time(f, repeat) for k, f in zip("abcde", (a, b, c, d, e), strict=True)}
+    return {
+        "N": n,
+        "ms": {
+            "a_laplacian_eigs": round(t["a"], 2),
+            "b_scipy_eigsh": round(t["b"], 2),
+            "c_net_given_eigs": round(t["c"], 2),
+            "d_end_to_end": round(t["d"], 2),
+            "e_lmf": round(t["e"], 2),
+        },
+        "ratio_d_over_b_plus_c": round(t["d"] / (t["b"] + t["c"]), 3),
+        "ratio_eigs_over_d": round(t["a"] / t["d"], 3),
+        "ratio_a_over_b": round(t["a"] / t["b"], 3),
+    }
+
+
 def bench(sizes: list[int], repeat: int, device: str) -> dict:
     torch.manual_seed(0)
     net = LMCNet().eval().to(device)
-    rows = []
-    for n in sizes:
-        it = sample_pair(n, SyntheticConfig(n_range=(n, n)))
-        xs = torch.from_numpy(it["xs"])[None].to(device)
-        lap_sp = _scipy_laplacian(xs.cpu())
-        vals, vecs = laplacian_eigs(xs, 32)
-        sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-
-        def a() -> None:
-            laplacian_eigs(xs, 32)
-            sync()
-
-        def b() -> None:
-            eigsh(lap_sp, k=32, which="SA")
-
-        def c() -> None:
-            with torch.no_grad():
-                net(xs, eigvals=vals, eigvecs=vecs)
-            sync()
-
-        def d() -> None:
-            with torch.no_grad():
-                net(xs)
-            sync()
-
-        def e() -> None:
-            laplacian_motion_fitting(xs)
-            sync()
-
-        t = {k: _time(f, repeat) for k, f in zip("abcde", (a, b, c, d, e), strict=True)}
-        rows.append(
-            {
-                "N": n,
-                "ms": {
-                    "a_laplacian_eigs": round(t["a"], 2),
-                    "b_scipy_eigsh": round(t["b"], 2),
-                    "c_net_given_eigs": round(t["c"], 2),
-                    "d_end_to_end": round(t["d"], 2),
-                    "e_lmf": round(t["e"], 2),
-                },
-                "ratio_d_over_b_plus_c": round(t["d"] / (t["b"] + t["c"]), 3),
-                "ratio_eigs_over_d": round(t["a"] / t["d"], 3),
-                "ratio_a_over_b": round(t["a"] / t["b"], 3),
-            }
-        )
+    rows = [_bench_size(net, n, repeat, device) for n in sizes]
     return {
         "benchmark": "core",
         "device": device if device == "cpu" else torch.cuda.get_device_name(),

@@ -85,10 +85,16 @@ def lightglue_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tenso
     p0 = torch.tensor([k.pt for k in kp0], dtype=torch.float32)[None]
     p1 = torch.tensor([k.pt for k in kp1], dtype=torch.float32)[None]
     feats = {
-        "image0": {"keypoints": p0, "descriptors": torch.from_numpy(d0)[None],
-                   "image_size": torch.tensor([[im0.shape[1], im0.shape[0]]])},  # LightGlue's (W, H)
-        "image1": {"keypoints": p1, "descriptors": torch.from_numpy(d1)[None],
-                   "image_size": torch.tensor([[im1.shape[1], im1.shape[0]]])},
+        "image0": {
+            "keypoints": p0,
+            "descriptors": torch.from_numpy(d0)[None],
+            "image_size": torch.tensor([[im0.shape[1], im0.shape[0]]]),
+        },  # LightGlue's (W, H)
+        "image1": {
+            "keypoints": p1,
+            "descriptors": torch.from_numpy(d1)[None],
+            "image_size": torch.tensor([[im1.shape[1], im1.shape[0]]]),
+        },
     }
     with torch.no_grad():
         out = lg(feats)
@@ -98,9 +104,13 @@ def lightglue_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tenso
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--data", type=Path, default=Path(os.environ.get("LMC_KORNIA_DATA", ROOT.parent / "shared" / "data")))
+    p.add_argument(
+        "--data", type=Path, default=Path(os.environ.get("LMC_KORNIA_DATA", ROOT.parent / "shared" / "data"))
+    )
     p.add_argument("--pair", type=int, default=0, help="line of nerf_fox_a/pairs_with_gt.txt")
-    p.add_argument("--weights", default=None, help="LMCRefiner checkpoint (name or path); random weights if omitted")
+    p.add_argument(
+        "--weights", default=None, help="LMCRefiner checkpoint (name or path); random weights if omitted"
+    )
     p.add_argument("--matcher", choices=["sift", "loftr", "lightglue"], default="sift")
     p.add_argument("--long-side", type=int, default=960)
     p.add_argument("--out", type=Path, default=Path("refined_matches.png"))
@@ -110,7 +120,9 @@ def main() -> int:
     long_side = min(args.long_side, 640) if args.matcher == "loftr" else args.long_side
     im0, k0 = resize(im0, k0, long_side)
     im1, k1 = resize(im1, k1, long_side)
-    matches = {"sift": sift_nn_matches, "loftr": loftr_matches, "lightglue": lightglue_matches}[args.matcher](im0, im1)
+    matches = {"sift": sift_nn_matches, "loftr": loftr_matches, "lightglue": lightglue_matches}[args.matcher](
+        im0, im1
+    )
     refiner = LMCRefiner.from_pretrained(args.weights) if args.weights else LMCRefiner()
     data = {**matches, "K0": torch.from_numpy(k0).float()[None], "K1": torch.from_numpy(k1).float()[None]}
     with torch.no_grad():
@@ -126,7 +138,9 @@ def main() -> int:
             continue
         n0 = cv2.undistortPoints(x0[sel][:, None], k0, None)[:, 0]
         n1 = cv2.undistortPoints(x1[sel][:, None], k1, None)[:, 0]
-        e, inl = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1.0 / k0[0, 0])
+        e, inl = cv2.findEssentialMat(
+            n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1.0 / k0[0, 0]
+        )
         if e is None or e.shape != (3, 3):
             print(f"RANSAC on {name}: failed")
             continue
@@ -138,15 +152,22 @@ def main() -> int:
     h = max(im0.shape[0], im1.shape[0])
     canvas = np.zeros((h, im0.shape[1] + im1.shape[1]), dtype=np.uint8)
     canvas[: im0.shape[0], : im0.shape[1]] = im0
-    canvas[: im1.shape[0], im0.shape[1]:] = im1
+    canvas[: im1.shape[0], im0.shape[1] :] = im1
     fig, ax = plt.subplots(figsize=(12, 12 * h / canvas.shape[1]))
     ax.imshow(canvas, cmap="gray")
     colours = plt.get_cmap("RdYlGn")(probs)
     for i in np.argsort(probs):
-        ax.plot([x0[i, 0], x1[i, 0] + im0.shape[1]], [x0[i, 1], x1[i, 1]], color=colours[i], lw=0.6,
-                alpha=0.3 + 0.7 * probs[i])
+        ax.plot(
+            [x0[i, 0], x1[i, 0] + im0.shape[1]],
+            [x0[i, 1], x1[i, 1]],
+            color=colours[i],
+            lw=0.6,
+            alpha=0.3 + 0.7 * probs[i],
+        )
     ax.set_axis_off()
-    ax.set_title(f"{args.matcher} + LMCRefiner: {int(kept.sum())}/{len(kept)} kept (colour = inlier probability)")
+    ax.set_title(
+        f"{args.matcher} + LMCRefiner: {int(kept.sum())}/{len(kept)} kept (colour = inlier probability)"
+    )
     fig.savefig(args.out, dpi=100, bbox_inches="tight")
     print(f"wrote {args.out}")
     return 0

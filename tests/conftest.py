@@ -51,7 +51,9 @@ def dtype(request: pytest.FixtureRequest) -> torch.dtype:
     return request.param
 
 
-def coherent_motion(n: int, outlier_ratio: float, seed: int = 0, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+def coherent_motion(
+    n: int, outlier_ratio: float, seed: int = 0, dtype=torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Correspondences ``(1, n, 4)`` of a smooth motion field with random outliers, and labels ``(1, n)``."""
     g = torch.Generator().manual_seed(seed)
     x0 = torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1

@@ -78,6 +78,22 @@ def test_knn_includes_self_and_ignores_padding():
     assert not valid[1, 12:].any()
 
 
+def test_kdtree_and_brute_force_neighbours_agree(monkeypatch):
+    import lmc_kornia.graph as g
+
+    xs = torch.rand(2, 600, 4, dtype=torch.float64)
+    mask = torch.ones(2, 600, dtype=torch.bool)
+    mask[0, 500:] = False
+    tree = knn_graph(xs, 8, mask)
+    monkeypatch.setattr(g, "_KDTREE_MIN_N", 10**9)
+    brute = knn_graph(xs, 8, mask)
+    for a, b in zip(tree, brute, strict=True):
+        if a.dtype == torch.bool or a.dtype == torch.long:
+            assert torch.equal(a, b)
+        else:
+            torch.testing.assert_close(a, b)
+
+
 def test_proposition_1_full_spectrum_equals_solve_and_minimises_objective():
     torch.manual_seed(0)
     xs = torch.rand(1, 80, 4, dtype=torch.float64)

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from lmc_kornia import LMCNet
-from lmc_kornia.layers import CRLayer, LCLayer, Smoother
 from lmc_kornia.graph import graph_laplacian, laplacian_eigs
+from lmc_kornia.layers import CRLayer, LCLayer, Smoother
 
 # Absolute 1e-4 is below the float32 noise of the reference itself: our float64 model
 # differs from the float32 reference logits (|logit| up to 36) by 2.5e-4, and a 1e-7
@@ -194,3 +194,23 @@ def test_bad_inputs_raise_clear_errors():
     full = LMCNet(image_feats_dim=134, geom_feats_dim=2, channels=8, clusters=4, num_blocks=1)
     with pytest.raises(ValueError, match="image_feats must have 134 channels"):
         full(torch.rand(1, 10, 4), image_feats=torch.rand(1, 10, 100), geom_feats=torch.rand(1, 10, 2))
+
+
+def test_masked_batch_norm_equals_batch_norm_on_real_rows():
+    from lmc_kornia.layers import MaskedBatchNorm
+
+    torch.manual_seed(0)
+    x = torch.randn(3, 5, 40, dtype=torch.float64)
+    mask = torch.rand(3, 40) > 0.3
+    ours = MaskedBatchNorm(5).double().train()
+    ref = torch.nn.BatchNorm1d(5).double().train()
+    with torch.no_grad():
+        ours.weight.uniform_()
+        ref.weight.copy_(ours.weight)
+    y = ours(x, mask)
+    rows = x.transpose(1, 2)[mask]
+    expected = ref(rows)
+    torch.testing.assert_close(y.transpose(1, 2)[mask], expected)
+    assert (y.transpose(1, 2)[~mask] == 0).all()
+    torch.testing.assert_close(ours.running_mean, ref.running_mean)
+    torch.testing.assert_close(ours.running_var, ref.running_var)

@@ -45,7 +45,9 @@ def test_dict_api_with_batch_indexes_equals_score_per_pair(dtype):
         with torch.no_grad():
             alone = ref.score(k0[i][None], k1[i][None], K0=_k().to(dtype), K1=_k().to(dtype))
         sel = data["batch_indexes"] == i
-        torch.testing.assert_close(out["inlier_logits"][sel], alone[0][perm[sel] - sum(sizes[:i])], atol=tol, rtol=tol)
+        torch.testing.assert_close(
+            out["inlier_logits"][sel], alone[0][perm[sel] - sum(sizes[:i])], atol=tol, rtol=tol
+        )
 
 
 def test_round_trip_and_strict_loading(tmp_path):
@@ -55,8 +57,12 @@ def test_round_trip_and_strict_loading(tmp_path):
     assert set(raw) == {"config", "state_dict", "meta"} and raw["meta"]["note"] == "test"
     loaded = LMCRefiner.from_pretrained(path, map_location="cpu")
     assert loaded.threshold == 0.8 and loaded.normalization == "image"
-    data = {"keypoints0": torch.rand(60, 2) * 300, "keypoints1": torch.rand(60, 2) * 300,
-            "hw0": (480, 640), "hw1": (480, 640)}
+    data = {
+        "keypoints0": torch.rand(60, 2) * 300,
+        "keypoints1": torch.rand(60, 2) * 300,
+        "hw0": (480, 640),
+        "hw1": (480, 640),
+    }
     with torch.no_grad():
         torch.testing.assert_close(loaded(data)["inlier_logits"], ref(data)["inlier_logits"], atol=0, rtol=0)
     raw["config"]["model"]["channels"] = 32
@@ -92,7 +98,14 @@ def test_empty_input_gives_typed_empty_outputs():
 def test_few_matches_still_scored(n):
     ref = _refiner()
     with torch.no_grad():
-        out = ref({"keypoints0": torch.rand(n, 2) * 100, "keypoints1": torch.rand(n, 2) * 100, "K0": _k(), "K1": _k()})
+        out = ref(
+            {
+                "keypoints0": torch.rand(n, 2) * 100,
+                "keypoints1": torch.rand(n, 2) * 100,
+                "K0": _k(),
+                "K1": _k(),
+            }
+        )
     assert out["inlier_logits"].shape == (n,) and torch.isfinite(out["inlier_logits"]).all()
 
 
@@ -112,7 +125,9 @@ def test_guards():
     with pytest.raises(ValueError, match="needs intrinsics K0/K1"):
         ref({"keypoints0": good, "keypoints1": good})
     with pytest.raises(ValueError, match=r"hw0 must be \(H, W\)"):
-        LMCRefiner(normalization="image", **CONF)({"keypoints0": good, "keypoints1": good, "hw0": (1, 2, 3), "hw1": (4, 5)})
+        LMCRefiner(normalization="image", **CONF)(
+            {"keypoints0": good, "keypoints1": good, "hw0": (1, 2, 3), "hw1": (4, 5)}
+        )
     with pytest.raises(ValueError, match="K must have shape"):
         ref({"keypoints0": good, "keypoints1": good, "K0": torch.eye(4)[None], "K1": _k()})
     with pytest.raises(ValueError, match="normalization"):
@@ -122,14 +137,25 @@ def test_guards():
 def test_warns_on_the_other_normalisation():
     ref = _refiner()  # trained with intrinsics
     with pytest.warns(UserWarning, match="'intrinsics' normalisation"):
-        ref({"keypoints0": torch.rand(20, 2) * 100, "keypoints1": torch.rand(20, 2) * 100,
-             "hw0": (200, 300), "hw1": (200, 300)})
+        ref(
+            {
+                "keypoints0": torch.rand(20, 2) * 100,
+                "keypoints1": torch.rand(20, 2) * 100,
+                "hw0": (200, 300),
+                "hw1": (200, 300),
+            }
+        )
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     ref = _refiner()
-    data = {"keypoints0": torch.rand(200, 2) * 500, "keypoints1": torch.rand(200, 2) * 500, "K0": _k(), "K1": _k()}
+    data = {
+        "keypoints0": torch.rand(200, 2) * 500,
+        "keypoints1": torch.rand(200, 2) * 500,
+        "K0": _k(),
+        "K1": _k(),
+    }
     with torch.no_grad():
         cpu = ref(data)["inlier_logits"]
         gpu = ref.cuda()({k: v.cuda() for k, v in data.items()})["inlier_logits"]

@@ -50,8 +50,16 @@ def _compose(overrides, out_dir=None):
 
 
 def test_every_experiment_is_there():
-    expected = {"ablation_baseline", "ablation_cr", "ablation_full", "ablation_ke16", "ablation_ke32",
-                "ablation_ke64", "ablation_solve", "lmcnet_f"}
+    expected = {
+        "ablation_baseline",
+        "ablation_cr",
+        "ablation_full",
+        "ablation_ke16",
+        "ablation_ke32",
+        "ablation_ke64",
+        "ablation_solve",
+        "lmcnet_f",
+    }
     assert expected <= set(EXPERIMENTS)
 
 
@@ -66,15 +74,27 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
 
 
 def test_cfg_job_prints_config_in_a_subprocess():
-    res = subprocess.run([sys.executable, "-m", "lmc_kornia.train", "+experiment=ablation_ke16", "--cfg", "job"],
-                         capture_output=True, text=True, timeout=120, check=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "lmc_kornia.train", "+experiment=ablation_ke16", "--cfg", "job"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     assert "k_e: 16" in res.stdout and "task_name: ablation_ke16" in res.stdout
 
 
 def test_sweep_makes_one_run_directory_per_experiment(tmp_path):
-    cmd = [sys.executable, "-m", "lmc_kornia.train", "-m",
-           "+experiment=ablation_ke16,ablation_ke32,ablation_ke64", "+trainer.fast_dev_run=true",
-           f"hydra.sweep.dir={tmp_path}", *TINY]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lmc_kornia.train",
+        "-m",
+        "+experiment=ablation_ke16,ablation_ke32,ablation_ke64",
+        "+trainer.fast_dev_run=true",
+        f"hydra.sweep.dir={tmp_path}",
+        *TINY,
+    ]
     subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=True)
     runs = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
     assert len(runs) == 3 and all(any(f"ablation_ke{k}" in r for r in runs) for k in (16, 32, 64))
@@ -86,6 +106,7 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["global_step"] == 6 and "f1" in saved["model"] and "f1" in saved["lmf"]
+    assert "f1" in saved["test"]["model"] and "f1" in saved["test"]["lmf"]
     assert summary["model"] == saved["model"]
     ref = LMCRefiner.from_pretrained(tmp_path / "lmc_refiner.pt")
     assert ref.normalization == "intrinsics" and ref.net.conf["channels"] == 16
@@ -107,12 +128,22 @@ class _Record(L.Callback):
 def test_a_few_hundred_steps_lower_loss_and_raise_f1():
     L.seed_everything(0)
     dm = SyntheticDataModule(batch_size=4, val_size=8, n_range=(150, 300), outlier_ratio=(0.5, 0.8))
-    module = LMCLightningModule(model=dict(channels=32, clusters=16, num_blocks=2, k_e=16),
-                                threshold=0.5, geom_loss_start=10**9)
+    module = LMCLightningModule(
+        model=dict(channels=32, clusters=16, num_blocks=2, k_e=16), threshold=0.5, geom_loss_start=10**9
+    )
     rec = _Record()
-    trainer = L.Trainer(max_steps=250, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, limit_val_batches=2, val_check_interval=250,
-                        check_val_every_n_epoch=None, num_sanity_val_steps=0, callbacks=[rec])
+    trainer = L.Trainer(
+        max_steps=250,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=2,
+        val_check_interval=250,
+        check_val_every_n_epoch=None,
+        num_sanity_val_steps=0,
+        callbacks=[rec],
+    )
     trainer.validate(module, datamodule=dm, verbose=False)
     f1_before = module.last_val["val/f1"]
     trainer.fit(module, datamodule=dm)
@@ -125,27 +156,50 @@ def test_a_few_hundred_steps_lower_loss_and_raise_f1():
 
 def test_killed_run_resumes_at_the_same_global_step(tmp_path):
     run_dir = tmp_path / "run"
-    base = [sys.executable, "-m", "lmc_kornia.train", f"hydra.run.dir={run_dir}", *TINY, "logger=null",
-            "+callbacks.model_checkpoint.every_n_train_steps=4", "trainer.val_check_interval=1000"]
-    proc = subprocess.Popen([*base, "trainer.max_steps=100000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    base = [
+        sys.executable,
+        "-m",
+        "lmc_kornia.train",
+        f"hydra.run.dir={run_dir}",
+        *TINY,
+        "+callbacks.model_checkpoint.every_n_train_steps=4",
+        "trainer.val_check_interval=1000",
+    ]
+    log = open(tmp_path / "run.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [*base, "trainer.max_steps=100000"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
     last = run_dir / "checkpoints" / "last.ckpt"
     try:
-        deadline = time.time() + 300
+        deadline = time.time() + 240
         while time.time() < deadline:
-            if last.is_file():
-                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-                if step >= 8:
+            if proc.poll() is not None:
+                pytest.fail("training exited early:\n" + (tmp_path / "run.log").read_text()[-3000:])
+            try:
+                if (
+                    last.is_file()
+                    and torch.load(last, map_location="cpu", weights_only=False)["global_step"] >= 8
+                ):
                     break
-            time.sleep(1)
+            except (EOFError, RuntimeError):  # caught while being written: look again
+                pass
+            time.sleep(0.5)
         else:
-            pytest.fail("no checkpoint with 8 steps within 300 s")
+            pytest.fail("no checkpoint with 8 steps within 240 s")
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+        log.close()
     step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-    cfg = _compose([*TINY, "logger=null", f"ckpt_path={last}", f"trainer.max_steps={step + 2}",
-                    "trainer.val_check_interval=1000"], tmp_path / "resumed")
+    cfg = _compose(
+        [
+            *TINY,
+            f"ckpt_path={last}",
+            f"trainer.max_steps={step + 2}",
+            "trainer.val_check_interval=1000",
+        ],
+        tmp_path / "resumed",
+    )
     rec = _Record()
     from hydra.utils import instantiate
 

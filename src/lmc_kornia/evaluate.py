@@ -38,7 +38,9 @@ log = logging.getLogger(__name__)
 PRUNERS = ("none", "lmf", "lmcnet")
 
 
-def ransac_pose(x0: np.ndarray, x1: np.ndarray, threshold: float, confidence: float) -> tuple[np.ndarray, np.ndarray] | None:
+def ransac_pose(
+    x0: np.ndarray, x1: np.ndarray, threshold: float, confidence: float
+) -> tuple[np.ndarray, np.ndarray] | None:
     """``cv2.findEssentialMat`` + ``cv2.recoverPose`` on normalised coordinates; None if it fails."""
     if len(x0) < 5:
         return None
@@ -69,8 +71,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
             raise ValueError("pruner 'lmcnet' needs checkpoint=<name or path> (e.g. a run's lmc_refiner.pt)")
         refiner = LMCRefiner.from_pretrained(cfg.checkpoint)
     dm = instantiate(cfg.data)
-    res: dict[str, dict[str, list[float]]] = {p: {"precision": [], "recall": [], "f1": [], "pose_err": [], "time_ms": []}
-                                              for p in cfg.pruners}
+    res: dict[str, dict[str, list[float]]] = {
+        p: {"precision": [], "recall": [], "f1": [], "pose_err": [], "time_ms": []} for p in cfg.pruners
+    }
     for batch in dm.val_dataloader():
         for i in range(batch["xs"].shape[0]):
             m = batch["mask"][i]
@@ -98,8 +101,14 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                     if est is None:
                         err = float("inf")
                     else:
-                        err = float(pose_error_deg(torch.from_numpy(est[0])[None], torch.from_numpy(est[1])[None],
-                                                   batch["R"][i][None].double(), batch["t"][i][None].double())[0])
+                        err = float(
+                            pose_error_deg(
+                                torch.from_numpy(est[0])[None],
+                                torch.from_numpy(est[1])[None],
+                                batch["R"][i][None].double(),
+                                batch["t"][i][None].double(),
+                            )[0]
+                        )
                     res[name]["pose_err"].append(err)
     summary: dict[str, Any] = {}
     for name, r in res.items():
@@ -113,9 +122,14 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         summary[name] = s
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps({"config": OmegaConf.to_container(cfg, resolve=True),
-                                                  "results": summary}, indent=2))
-    cols = [c for c in ("precision", "recall", "f1", "auc@5", "auc@10", "auc@20", "time_ms") if c in summary[cfg.pruners[0]]]
+    (out / "results.json").write_text(
+        json.dumps({"config": OmegaConf.to_container(cfg, resolve=True), "results": summary}, indent=2)
+    )
+    cols = [
+        c
+        for c in ("precision", "recall", "f1", "auc@5", "auc@10", "auc@20", "time_ms")
+        if c in summary[cfg.pruners[0]]
+    ]
     lines = ["| pruner | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, s in summary.items():
         lines.append(f"| {name} | " + " | ".join(f"{s.get(c, float('nan')):.3f}" for c in cols) + " |")

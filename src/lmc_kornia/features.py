@@ -62,8 +62,14 @@ def sift_correspondence_features(
     for name, t in (("desc0", desc0), ("desc1", desc1)):
         if t.dim() != 2 or t.shape != (n, 128):
             raise ValueError(f"{name} must have shape (N, 128) = ({n}, 128), got {tuple(t.shape)}")
-    for name, t in (("resp0", resp0), ("resp1", resp1), ("size0", size0), ("size1", size1),
-                    ("angle0_deg", angle0_deg), ("angle1_deg", angle1_deg)):
+    for name, t in (
+        ("resp0", resp0),
+        ("resp1", resp1),
+        ("size0", size0),
+        ("size1", size1),
+        ("angle0_deg", angle0_deg),
+        ("angle1_deg", angle1_deg),
+    ):
         if t.shape != (n,):
             raise ValueError(f"{name} must have shape (N,) = ({n},), got {tuple(t.shape)}")
     d0, d1 = desc0.float(), desc1.float()
@@ -123,11 +129,15 @@ def kornia_sift_attributes(lafs: Tensor, responses: Tensor, descs: Tensor) -> di
         "response": responses[0].float(),
         "size": 2.0 * get_laf_scale(lafs)[0, :, 0, 0],
         "angle": get_laf_orientation(lafs)[0, :, 0],
-        "desc": descs[0].float() * SIFT_STATS["desc_norm"][0] / descs[0].float().norm(dim=1, keepdim=True).clamp_min(1e-12),
+        "desc": descs[0].float()
+        * SIFT_STATS["desc_norm"][0]
+        / descs[0].float().norm(dim=1, keepdim=True).clamp_min(1e-12),
     }
 
 
-def features_for_matches(attr0: dict[str, Tensor], attr1: dict[str, Tensor], idx0: Tensor, idx1: Tensor) -> tuple[Tensor, Tensor]:
+def features_for_matches(
+    attr0: dict[str, Tensor], attr1: dict[str, Tensor], idx0: Tensor, idx1: Tensor
+) -> tuple[Tensor, Tensor]:
     """``sift_correspondence_features`` of matches ``(idx0[i], idx1[i])`` of two attribute dicts."""
     a, b = {k: v[idx0] for k, v in attr0.items()}, {k: v[idx1] for k, v in attr1.items()}
     return sift_correspondence_features(

@@ -32,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -41,11 +42,12 @@ LaplacianKind = Literal["reference", "normalized"]
 EigMethod = Literal["auto", "chebyshev", "dense", "scipy"]
 
 _CDIST_CHUNK_ELEMS = 1 << 24
+_KDTREE_MIN_N = 256
+# the first filter damps [0.1 λ_max, λ_max]: the wanted end of a kNN-graph spectrum lies far below
+_FIRST_CUT = 0.1
 
 
-def knn_graph(
-    xs: Tensor, knn: int = 8, mask: Tensor | None = None
-) -> tuple[Tensor, Tensor, Tensor]:
+def knn_graph(xs: Tensor, knn: int = 8, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """k nearest neighbours of every correspondence in the 4-D space, the node itself included.
 
     Args:
@@ -69,6 +71,8 @@ def knn_graph(
         empty = torch.zeros(b, n, k, dtype=torch.long, device=xs.device)
         return empty, empty.to(xs.dtype), empty.bool()
     x = masked_fill_rows(xs, m)
+    if xs.device.type == "cpu" and n >= _KDTREE_MIN_N:
+        return _knn_kdtree(x, m, k)
     chunk = max(1, _CDIST_CHUNK_ELEMS // max(1, b * n))
     idx_parts, d_parts = [], []
     padded = not bool(m.all())
@@ -86,6 +90,34 @@ def knn_graph(
     dist2 = torch.where(valid, dist2, torch.zeros((), dtype=xs.dtype, device=xs.device))
     idx = torch.where(valid, idx, torch.arange(n, device=xs.device)[None, :, None].expand_as(idx))
     return idx, dist2, valid
+
+
+def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Exact kNN on the CPU with scipy's k-d tree (float64 distances), item by item.
+
+    For N in the thousands it is several times faster than the brute-force ``cdist`` + ``topk``
+    that the CUDA path uses, and returns the same neighbours (ties aside).
+    """
+    from scipy.spatial import cKDTree
+
+    b, n, _ = x.shape
+    idx = torch.arange(n)[None, :, None].expand(b, n, k).clone()
+    dist2 = torch.zeros(b, n, k, dtype=torch.float64)
+    valid = torch.zeros(b, n, k, dtype=torch.bool)
+    xn = x.detach().double().numpy()
+    mn = m.cpu().numpy()
+    for i in range(b):
+        rows = np.flatnonzero(mn[i])
+        kk = min(k, len(rows))
+        if kk == 0:
+            continue
+        d, j = cKDTree(xn[i, rows]).query(xn[i, rows], k=kk, workers=-1)
+        d, j = d.reshape(len(rows), kk), j.reshape(len(rows), kk)
+        r = torch.from_numpy(rows)
+        idx[i, r, :kk] = torch.from_numpy(rows[j])
+        dist2[i, r, :kk] = torch.from_numpy(d**2)
+        valid[i, r, :kk] = True
+    return idx, dist2.to(x.dtype), valid
 
 
 @dataclass
@@ -117,6 +149,14 @@ class GraphLaplacian:
         c = x.shape[-1]
         ax = torch.sparse.mm(self.adj, x.reshape(b * n, c)).reshape(b, n, c)
         return self.diag.unsqueeze(-1) * x - ax
+
+    def to(self, dtype: torch.dtype) -> GraphLaplacian:
+        """The same operator in another floating dtype."""
+        if dtype == self.diag.dtype:
+            return self
+        return GraphLaplacian(
+            self.adj.to(dtype), self.diag.to(dtype), self.mask, self.knn_idx, self.knn_valid
+        )
 
     def to_dense(self) -> Tensor:
         """The dense Laplacians :math:`(B, N, N)`; for tests and small graphs only."""
@@ -222,8 +262,17 @@ def _chebyshev_filter(lap: GraphLaplacian, x: Tensor, degree: int, cut: Tensor, 
 
 
 def _eigs_chebyshev(
-    lap: GraphLaplacian, k_e: int, tol: float, max_iter: int, degree: int, seed: int
+    lap: GraphLaplacian,
+    k_e: int,
+    tol: float,
+    max_iter: int,
+    degree: int,
+    seed: int,
+    filter_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor]:
+    # the polynomial filter only has to point the block at the wanted subspace, so it may run
+    # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
+    lap_f = lap.to(filter_dtype or lap.diag.dtype)
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
     p = min(int(lap.mask.sum(1).min()), k_e + max(8, k_e // 2))
@@ -232,12 +281,15 @@ def _eigs_chebyshev(
     x = x * lap.mask.unsqueeze(-1)
     upper = lap.upper_bound().clamp_min(1e-12).reshape(b, 1, 1) * 1.01
     theta, x, lx = _rayleigh_ritz(lap, x)
-    for _ in range(max_iter):
+    for it in range(max_iter):
         res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
         if bool((res <= tol * upper.reshape(b, 1)).all()):
             break
         cut = theta[:, -1].reshape(b, 1, 1).clamp_max(upper * 0.99)
-        x = _chebyshev_filter(lap, x, degree, cut, upper)
+        if it == 0:
+            cut = torch.minimum(cut, upper * _FIRST_CUT)
+        fd = lap_f.diag.dtype
+        x = _chebyshev_filter(lap_f, x.to(fd), degree, cut.to(fd), upper.to(fd)).to(dtype)
         theta, x, lx = _rayleigh_ritz(lap, x)
     return theta[:, :k_e], x[..., :k_e]
 
@@ -248,15 +300,12 @@ def _eigs_dense(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
 
 
 def _eigs_scipy(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
-    import numpy as np
     import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
 
     b, n = lap.shape
     coo = lap.adj.to_sparse_coo().coalesce().cpu()
-    big = sp.csr_matrix(
-        (coo.values().double().numpy(), coo.indices().numpy()), shape=(b * n, b * n)
-    )
+    big = sp.csr_matrix((coo.values().double().numpy(), coo.indices().numpy()), shape=(b * n, b * n))
     diag = lap.diag.double().cpu().numpy()
     vals = np.zeros((b, k))
     vecs = np.zeros((b, n, k))
@@ -275,11 +324,12 @@ def laplacian_eigenpairs(
     lap: GraphLaplacian,
     k_e: int,
     method: EigMethod = "auto",
-    tol: float = 1e-7,
+    tol: float = 1e-6,
     max_iter: int = 100,
-    degree: int = 12,
+    degree: int = 24,
     dense_below: int = 400,
     seed: int = 0,
+    filter_dtype: torch.dtype | None = torch.float32,
 ) -> tuple[Tensor, Tensor]:
     """The ``k_e`` smallest eigenpairs of each Laplacian of a batch.
 
@@ -295,6 +345,8 @@ def laplacian_eigenpairs(
             ``"auto"``: dense for items with at most ``dense_below`` real rows, else Chebyshev.
         tol: residual ``‖Lu − λu‖ <= tol·λ_max`` for every kept pair (Chebyshev only).
         max_iter, degree: outer iterations and polynomial degree of the Chebyshev filter.
+        filter_dtype: dtype of the filter's sparse products (float32: twice as fast; the
+            Rayleigh-Ritz steps and the residual test stay in ``lap``'s dtype). None: ``lap``'s.
         seed: seed of the random start block, so results are deterministic.
 
     Returns:
@@ -318,7 +370,7 @@ def laplacian_eigenpairs(
         kk = min(k_e, int(n_valid[sel].min()))
         if method == "chebyshev" and kk < k_e:
             raise ValueError(f"method='chebyshev' needs at least k_e={k_e} rows per item")
-        w, v = _eigs_chebyshev(sub, kk, tol, max_iter, degree, seed)
+        w, v = _eigs_chebyshev(sub, kk, tol, max_iter, degree, seed, filter_dtype)
         vals[sel, :kk], vecs[sel, :, :kk] = w, v
     small = ~big if method in ("chebyshev", "auto") else n_valid > 0
     for i in small.nonzero().squeeze(1).tolist():

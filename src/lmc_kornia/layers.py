@@ -47,15 +47,31 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     """``BatchNorm1d`` over ``(B, C, N)`` whose training statistics count real rows only.
 
     Its parameters and buffers are those of ``nn.BatchNorm1d``, so checkpoints load as is.
+    In eval mode (running statistics) it is exactly ``BatchNorm1d``.
     """
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:  # type: ignore[override]
         if mask is None or not self.training or bool(mask.all()):
             return super().forward(x)
-        rows = x.transpose(1, 2)[mask]
-        out = torch.zeros_like(x.transpose(1, 2))
-        out[mask] = super().forward(rows)
-        return out.transpose(1, 2)
+        w = mask[:, None, :].to(x.dtype)
+        cnt = w.sum()
+        mean = (x * w).sum((0, 2)) / cnt
+        centred = x - mean[None, :, None]
+        var = (centred.square() * w).sum((0, 2)) / cnt
+        if self.track_running_stats and self.running_mean is not None and self.running_var is not None:
+            with torch.no_grad():
+                self.num_batches_tracked += 1
+                mom = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+                unbiased = var * cnt / (cnt - 1).clamp_min(1.0)
+                self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), mom)
+                self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), mom)
+        scale = torch.rsqrt(var + self.eps)
+        if self.affine:
+            scale = scale * self.weight
+        y = centred * scale[None, :, None]
+        if self.affine:
+            y = y + self.bias[None, :, None]
+        return y * w
 
 
 class NormActConv(nn.Module):
@@ -119,9 +135,7 @@ class LCLayer(nn.Module):
         self.mlp_out = nn.Conv2d(bottleneck, bottleneck, 1)
         self.up = nn.Conv1d(bottleneck, channels, 1)
 
-    def forward(
-        self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
+    def forward(self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor, mask: Tensor | None = None) -> Tensor:
         f = self.down(x)
         diff = f.unsqueeze(-1) - gather_neighbours(f, knn_idx)
         h = self.mlp_in(diff)

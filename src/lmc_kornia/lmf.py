@@ -98,5 +98,10 @@ class LaplacianMotionFitting(nn.Module):
 
     def forward(self, xs: Tensor, mask: Tensor | None = None) -> dict[str, Tensor]:
         return laplacian_motion_fitting(
-            xs, self.k_e, self.eta, self.threshold, mask=mask, **self.graph  # type: ignore[arg-type]
+            xs,
+            self.k_e,
+            self.eta,
+            self.threshold,
+            mask=mask,
+            **self.graph,  # type: ignore[arg-type]
         )

@@ -42,10 +42,7 @@ def balanced_bce(logits: Tensor, labels: Tensor, mask: Tensor | None = None) -> 
         0-d tensor: mean over items of ``0.5·L_pos + 0.5·L_neg`` (a class absent from an item
         contributes 0).
     """
-    if labels.dtype == torch.bool:
-        lab = labels.to(logits.dtype) * 2 - 1
-    else:
-        lab = labels.to(logits.dtype)
+    lab = labels.to(logits.dtype) * 2 - 1 if labels.dtype == torch.bool else labels.to(logits.dtype)
     if mask is not None:
         lab = lab * mask.to(lab.dtype)
     pos = (lab > 0).to(logits.dtype)
@@ -135,7 +132,9 @@ def geometric_loss_from_weights(
     d = symmetric_epipolar_distance(virtual[..., :2], virtual[..., 2:], e).clamp_max(clamp)
     per_item = d.mean(1)
     if not bool(ok.all()):
-        log.warning("geometric loss: %d of %d items have a degenerate 8-point system", int((~ok).sum()), len(ok))
+        log.warning(
+            "geometric loss: %d of %d items have a degenerate 8-point system", int((~ok).sum()), len(ok)
+        )
     loss = (per_item * ok.to(per_item.dtype)).sum() / ok.sum().clamp_min(1).to(per_item.dtype)
     return loss, ok
 

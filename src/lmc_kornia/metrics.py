@@ -76,7 +76,9 @@ def pose_map(errors: Sequence[float] | np.ndarray, thresholds: Sequence[float] =
     return out
 
 
-def pose_from_weights(xs: Tensor, weights: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def pose_from_weights(
+    xs: Tensor, weights: Tensor, mask: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Relative pose from the weighted 8-point essential matrix (no RANSAC; fast validation).
 
     Args:

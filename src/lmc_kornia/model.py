@@ -152,9 +152,7 @@ class LMCNet(nn.Module):
         """The learnable η of every CR-Layer, by parameter name."""
         return {k: float(v.detach()) for k, v in self.named_parameters() if k.endswith(".eta")}
 
-    def graph_inputs(
-        self, xs: Tensor, mask: Tensor | None = None
-    ) -> tuple[Tensor | None, Tensor | None]:
+    def graph_inputs(self, xs: Tensor, mask: Tensor | None = None) -> tuple[Tensor | None, Tensor | None]:
         """Eigenpairs ``(B, k_e)``, ``(B, N, k_e)`` of the graph of ``xs`` with this model's settings.
 
         Use in data workers to precompute what :meth:`forward` would otherwise compute.
@@ -214,7 +212,12 @@ class LMCNet(nn.Module):
         knn_mask = None if bool(m.all()) else m
         with torch.no_grad():
             lap = graph_laplacian(
-                xs, c["knn"], c["sigma"], c["min_weight"], m, c["laplacian"],
+                xs,
+                c["knn"],
+                c["sigma"],
+                c["min_weight"],
+                m,
+                c["laplacian"],
                 dtype=torch.float64 if c["spectral"] == "eig" else xs.dtype,
             )
         if c["spectral"] == "solve":
@@ -241,7 +244,9 @@ class LMCNet(nn.Module):
             parts.append(masked_fill_rows(geom_feats, m).transpose(1, 2))
         f = self.geom_cn(self.geom_embed(torch.cat(parts, 1)), knn_mask)
         if image_feats is not None:
-            f = f + self.image_cn(self.image_embed(masked_fill_rows(image_feats, m).transpose(1, 2)), knn_mask)
+            f = f + self.image_cn(
+                self.image_embed(masked_fill_rows(image_feats, m).transpose(1, 2)), knn_mask
+            )
         for block in self.blocks:
             f = block(f, knn, smoother if c["use_cr"] else None, knn_mask)
         logits = self.predictor(torch.relu(self.predictor_bn(f, knn_mask))).squeeze(1)

@@ -34,7 +34,7 @@ def _cls_metrics(threshold: float) -> MetricCollection:
 
 
 def step_decay(step: int, start: int, every: int, factor: float, base_lr: float, min_lr: float) -> float:
-    """The reference schedule as a multiplier of ``base_lr``: ×factor every ``every`` steps after ``start``."""
+    """The reference schedule as a multiplier of ``base_lr``: ×factor every ``every`` steps from ``start``."""
     if step < start:
         return 1.0
     lr = base_lr * factor ** ((step - start) // every + 1)
@@ -79,6 +79,7 @@ class LMCLightningModule(L.LightningModule):
         self.pose = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
         self.lmf_pose = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
         self.lmf_conf = dict(lmf) if lmf else None
+        self._lmf_cache: dict[tuple, Tensor] = {}
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.net(
@@ -130,13 +131,19 @@ class LMCLightningModule(L.LightningModule):
             r, t, ok = pose_from_weights(batch["xs"][sel], torch.relu(torch.tanh(logits[sel])), mask[sel])
             self.pose[stage + "_"].update(r, t, batch["R"][sel], batch["t"][sel], ok)
         if self.lmf_conf is not None:
-            out = laplacian_motion_fitting(batch["xs"], mask=mask, **self.lmf_conf)
-            inl = out["inliers"]
+            inl = self._lmf_inliers(batch["xs"], mask)
             self.lmf_metrics[stage + "_"].update(inl[scored].float(), (labels[scored] > 0).long())
             if bool(has_pose.any()):
                 sel = has_pose
                 r, t, ok = pose_from_weights(batch["xs"][sel], inl[sel].to(batch["xs"].dtype), mask[sel])
                 self.lmf_pose[stage + "_"].update(r, t, batch["R"][sel], batch["t"][sel], ok)
+
+    def _lmf_inliers(self, xs: Tensor, mask: Tensor) -> Tensor:
+        """LMF inliers :math:`(B, N)`, cached by content: the validation pairs repeat every epoch."""
+        key = (tuple(xs.shape), float(xs.double().sum()), float((xs.double() ** 2).sum()), int(mask.sum()))
+        if key not in self._lmf_cache:
+            self._lmf_cache[key] = laplacian_motion_fitting(xs, mask=mask, **(self.lmf_conf or {}))["inliers"]
+        return self._lmf_cache[key].to(xs.device)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         loss = self.model_step(batch, "train")

@@ -63,7 +63,9 @@ def _resolve(name_or_path: str | os.PathLike) -> Path | str:
         return Path(env) / f"{name}.pt"
     if name in urls:
         return urls[name][0]
-    raise ValueError(f"unknown pretrained weights {name!r}; known names: {known_weights()} (or pass a file path)")
+    raise ValueError(
+        f"unknown pretrained weights {name!r}; known names: {known_weights()} (or pass a file path)"
+    )
 
 
 def _as_hw(hw: Any, b: int, name: str, device: torch.device) -> Tensor:
@@ -116,7 +118,9 @@ class LMCRefiner(nn.Module):
 
     # ------------------------------------------------------------------ weights
     @classmethod
-    def from_pretrained(cls, name_or_path: str | os.PathLike, map_location: str | torch.device = "cpu") -> LMCRefiner:
+    def from_pretrained(
+        cls, name_or_path: str | os.PathLike, map_location: str | torch.device = "cpu"
+    ) -> LMCRefiner:
         """Load a named weight, our plain checkpoint or the authors' checkpoint; strict.
 
         Raises:
@@ -146,9 +150,14 @@ class LMCRefiner(nn.Module):
             raise ValueError(f"{source}: not an lmc_kornia checkpoint (needs 'config' and 'state_dict' keys)")
         cfg = ckpt["config"]
         if int(cfg.get("format_version", FORMAT_VERSION)) > FORMAT_VERSION:
-            raise ValueError(f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}")
-        ref = cls(threshold=cfg.get("threshold", 0.95), normalization=cfg.get("normalization", "intrinsics"),
-                  **cfg.get("model", {}))
+            raise ValueError(
+                f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}"
+            )
+        ref = cls(
+            threshold=cfg.get("threshold", 0.95),
+            normalization=cfg.get("normalization", "intrinsics"),
+            **cfg.get("model", {}),
+        )
         try:
             ref.net.load_state_dict(ckpt["state_dict"], strict=True)
         except RuntimeError as err:
@@ -251,7 +260,9 @@ class LMCRefiner(nn.Module):
             if not k.is_floating_point():
                 raise ValueError(f"{name} must be a floating-point tensor, got {k.dtype}")
         if kpts0.shape != kpts1.shape:
-            raise ValueError(f"kpts0 and kpts1 must have the same shape, got {tuple(kpts0.shape)} and {tuple(kpts1.shape)}")
+            raise ValueError(
+                f"kpts0 and kpts1 must have the same shape, got {tuple(kpts0.shape)} and {tuple(kpts1.shape)}"
+            )
         m = check_mask(mask, kpts0)
         check_finite_rows(kpts0, m, "kpts0")
         check_finite_rows(kpts1, m, "kpts1")
@@ -289,7 +300,9 @@ class LMCRefiner(nn.Module):
                 shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
                 raise ValueError(f"{key} must have shape (NC, 2), got {shape}")
         if k0.shape != k1.shape:
-            raise ValueError(f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}")
+            raise ValueError(
+                f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}"
+            )
         nc = k0.shape[0]
         bidx = data.get("batch_indexes")
         bidx = torch.zeros(nc, dtype=torch.long, device=k0.device) if bidx is None else bidx.long()
@@ -323,8 +336,14 @@ class LMCRefiner(nn.Module):
             if data.get(key) is not None:
                 feats[key] = pad(data[key])
         logits = self.score(
-            pad(k0), pad(k1), mask, K0=data.get("K0"), K1=data.get("K1"),
-            hw0=data.get("hw0"), hw1=data.get("hw1"), **feats,
+            pad(k0),
+            pad(k1),
+            mask,
+            K0=data.get("K0"),
+            K1=data.get("K1"),
+            hw0=data.get("hw0"),
+            hw1=data.get("hw1"),
+            **feats,
         )
         flat = logits[bidx, pos]
         probs = self.probabilities(flat)

@@ -6,7 +6,8 @@ data and leaves in its run directory (``hydra.run.dir=...`` to choose it):
 
 - ``checkpoints/last.ckpt`` (resume with ``ckpt_path=...``) and the best checkpoint;
 - ``lmc_refiner.pt``: the plain checkpoint :meth:`lmc_kornia.LMCRefiner.from_pretrained` loads;
-- ``summary.json``: final validation metrics of the model and of LMF side by side;
+- ``summary.json``: metrics of the model (best checkpoint by validation F1) and of LMF side
+  by side, on the validation pairs and on held-out test pairs (``"test"``);
 - ``csv/`` and ``tensorboard/`` logs.
 
 Examples::
@@ -45,6 +46,15 @@ def _instantiate_group(group: DictConfig | None) -> list[Any]:
     return [instantiate(c) for c in group.values() if c is not None and "_target_" in c]
 
 
+def _side_by_side(metrics: dict[str, float], stage: str) -> dict[str, dict[str, float]]:
+    """``{"model": {...}, "lmf": {...}}`` from ``stage/...`` and ``stage/lmf_...`` keys."""
+    pre, lmf = f"{stage}/", f"{stage}/lmf_"
+    return {
+        "model": {k.removeprefix(pre): v for k, v in metrics.items() if not k.startswith(lmf)},
+        "lmf": {k.removeprefix(lmf): v for k, v in metrics.items() if k.startswith(lmf)},
+    }
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Train, validate the best checkpoint, write ``lmc_refiner.pt`` and ``summary.json``.
 
@@ -71,12 +81,24 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     wall = time.perf_counter() - start
     if trainer.fast_dev_run:
         return {"fast_dev_run": True, "global_step": trainer.global_step}
-    best = next((c.best_model_path for c in callbacks if hasattr(c, "best_model_path") and c.best_model_path), "")
+    best = next(
+        (c.best_model_path for c in callbacks if hasattr(c, "best_model_path") and c.best_model_path), ""
+    )
     final = LMCLightningModule.load_from_checkpoint(best, map_location="cpu") if best else module
-    val_trainer = L.Trainer(accelerator=cfg.trainer.get("accelerator", "auto"), devices=1, logger=False,
-                            enable_progress_bar=False, enable_checkpointing=False)
+    val_trainer = L.Trainer(
+        accelerator=cfg.trainer.get("accelerator", "auto"),
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+    )
     val_trainer.validate(final, datamodule=datamodule, verbose=False)
-    metrics = dict(getattr(final, "last_val", {}))
+    val_metrics = dict(getattr(final, "last_val", {}))
+    test_metrics: dict[str, float] = {}
+    if hasattr(datamodule, "test_dataloader"):
+        # the checkpoint was chosen on the validation pairs: report held-out pairs too
+        val_trainer.test(final, datamodule=datamodule, verbose=False)
+        test_metrics = dict(getattr(final, "last_test", {}))
     refiner = LMCRefiner(threshold=cfg.threshold, normalization=normalization, **final.net.conf)
     refiner.net.load_state_dict(final.net.state_dict())
     device = str(next(module.parameters()).device)
@@ -90,12 +112,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "best_checkpoint": best,
     }
     refiner.save_pretrained(out_dir / "lmc_refiner.pt", meta=meta)
-    summary = {
-        **meta,
-        "model": {k.removeprefix("val/"): v for k, v in metrics.items() if not k.startswith("val/lmf_")},
-        "lmf": {k.removeprefix("val/lmf_"): v for k, v in metrics.items() if k.startswith("val/lmf_")},
-        "etas": final.net.etas,
-    }
+    summary = {**meta, **_side_by_side(val_metrics, "val"), "etas": final.net.etas}
+    if test_metrics:
+        summary["test"] = _side_by_side(test_metrics, "test")
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     log.info("summary: %s", json.dumps(summary))
     return summary

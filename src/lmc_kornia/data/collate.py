@@ -17,9 +17,7 @@ from torch import Tensor
 from lmc_kornia.graph import laplacian_eigs
 
 
-def pad_collate(
-    items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = None
-) -> dict[str, Tensor]:
+def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = None) -> dict[str, Tensor]:
     """Stack pair dicts into a padded batch.
 
     Args:
@@ -57,8 +55,9 @@ def pad_collate(
     if bool(has_pose.any()):
         eye = np.eye(3)
         out["R"] = torch.as_tensor(np.stack([it.get("R", eye) for it in items]), dtype=torch.float32)
-        out["t"] = torch.as_tensor(np.stack([np.reshape(it.get("t", np.zeros(3)), 3) for it in items]),
-                                   dtype=torch.float32)
+        out["t"] = torch.as_tensor(
+            np.stack([np.reshape(it.get("t", np.zeros(3)), 3) for it in items]), dtype=torch.float32
+        )
         v = max(len(it.get("virtual", ())) for it in items)
         virt = torch.zeros(b, v, 4, dtype=torch.float32)
         for i, it in enumerate(items):

@@ -113,7 +113,9 @@ def _skew(t: np.ndarray) -> np.ndarray:
     return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
-def virtual_correspondences(E: np.ndarray, hw: tuple[int, int], K0: np.ndarray, K1: np.ndarray, grid: int = 20) -> np.ndarray:
+def virtual_correspondences(
+    E: np.ndarray, hw: tuple[int, int], K0: np.ndarray, K1: np.ndarray, grid: int = 20
+) -> np.ndarray:
     """Ground-truth virtual matches ``(grid², 4)`` in normalised coordinates.
 
     A ``grid x grid`` lattice of pixels in each image, normalised by ``K^{-1}``, then moved
@@ -125,7 +127,9 @@ def virtual_correspondences(E: np.ndarray, hw: tuple[int, int], K0: np.ndarray, 
     pix = np.c_[u.ravel(), v.ravel(), np.ones(grid * grid)]
     p0 = (pix @ np.linalg.inv(K0).T)[:, :2]
     p1 = (pix @ np.linalg.inv(K1).T)[:, :2]
-    c0, c1 = cv2.correctMatches(E.astype(np.float64), p0[None].astype(np.float64), p1[None].astype(np.float64))
+    c0, c1 = cv2.correctMatches(
+        E.astype(np.float64), p0[None].astype(np.float64), p1[None].astype(np.float64)
+    )
     return np.concatenate([c0[0], c1[0]], 1)
 
 
@@ -215,9 +219,15 @@ def _simulated_sift_features(
     d1 = (1 - mix) * d0 + mix * rng.gamma(0.6, 1.0, (n, 128))
     d0 = 512.0 * d0 / np.linalg.norm(d0, axis=1, keepdims=True)
     d1 = 512.0 * d1 / np.linalg.norm(d1, axis=1, keepdims=True)
-    t = {k: torch.from_numpy(np.asarray(v, dtype=np.float32)) for k, v in
-         dict(r0=resp0, r1=resp1, s0=size0, s1=size1, a0=ang0, a1=np.mod(ang1, 360), d0=d0, d1=d1).items()}
-    img, geo = sift_correspondence_features(t["r0"], t["r1"], t["s0"], t["s1"], t["a0"], t["a1"], t["d0"], t["d1"])
+    t = {
+        k: torch.from_numpy(np.asarray(v, dtype=np.float32))
+        for k, v in dict(
+            r0=resp0, r1=resp1, s0=size0, s1=size1, a0=ang0, a1=np.mod(ang1, 360), d0=d0, d1=d1
+        ).items()
+    }
+    img, geo = sift_correspondence_features(
+        t["r0"], t["r1"], t["s0"], t["s1"], t["a0"], t["a1"], t["d0"], t["d1"]
+    )
     return {"image_feats": img.numpy(), "geom_feats": geo.numpy()}
 
 
@@ -244,8 +254,14 @@ def _sample_dynamic(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str,
 
     boxes1 = np.array(
         [
-            np.r_[(np.array(b[:2]) + np.array(b[2:])) / 2 + m[0] - (np.array(b[2:]) - np.array(b[:2])) * m[1] / 2,
-                  (np.array(b[:2]) + np.array(b[2:])) / 2 + m[0] + (np.array(b[2:]) - np.array(b[:2])) * m[1] / 2]
+            np.r_[
+                (np.array(b[:2]) + np.array(b[2:])) / 2
+                + m[0]
+                - (np.array(b[2:]) - np.array(b[:2])) * m[1] / 2,
+                (np.array(b[:2]) + np.array(b[2:])) / 2
+                + m[0]
+                + (np.array(b[2:]) - np.array(b[:2])) * m[1] / 2,
+            ]
             for b, m in zip(boxes, motions, strict=True)
         ]
     )
@@ -256,7 +272,9 @@ def _sample_dynamic(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str,
     obj_idx = np.flatnonzero(own >= 0)
     bg_idx = np.flatnonzero(own < 0)
     n_obj_pts = min(len(obj_idx), int(0.6 * n_true))
-    take = np.r_[rng.permutation(obj_idx)[:n_obj_pts], rng.permutation(bg_idx)[: n_true - n_obj_pts]].astype(int)
+    take = np.r_[rng.permutation(obj_idx)[:n_obj_pts], rng.permutation(bg_idx)[: n_true - n_obj_pts]].astype(
+        int
+    )
     p0 = pts[take]
     o = own[take]
     p1 = p0.copy()

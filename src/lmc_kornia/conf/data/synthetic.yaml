@@ -5,7 +5,7 @@ num_workers: 0
 val_size: 32
 seed: 0
 mode: static             # "dynamic": moving objects over a static background (DETRAC setting)
-n_range: [300, 1000]
+n_range: [200, 600]      # the paper uses 2000; small pairs keep the quick profile quick
 outlier_ratio: [0.7, 0.95]
 structured_fraction: 0.15
 features: false          # simulate SIFT attributes and build LMCNet-F features

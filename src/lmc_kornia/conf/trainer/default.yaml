@@ -2,7 +2,7 @@
 _target_: lightning.Trainer
 accelerator: auto
 devices: 1
-max_steps: 300
+max_steps: 400
 val_check_interval: 100
 check_val_every_n_epoch: null
 log_every_n_steps: 10
