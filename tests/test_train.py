@@ -59,13 +59,18 @@ def test_every_experiment_is_there():
         "ablation_ke64",
         "ablation_solve",
         "lmcnet_f",
+        "yfcc",
+        "sun3d",
     }
     assert expected <= set(EXPERIMENTS)
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
-    cfg = _compose([f"+experiment={experiment}", "+trainer.fast_dev_run=true", *TINY], tmp_path)
+    # the dataset experiments (yfcc, sun3d) train on synthetic pairs here: no dumps in CI
+    cfg = _compose(
+        [f"+experiment={experiment}", "data=synthetic", "+trainer.fast_dev_run=true", *TINY], tmp_path
+    )
     assert cfg.task_name == experiment
     if experiment.startswith("ablation_ke"):
         assert cfg.model.k_e == int(experiment.removeprefix("ablation_ke"))

@@ -29,6 +29,7 @@ faster. ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -118,6 +119,13 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         dist2[i, r, :kk] = torch.from_numpy(d**2)
         valid[i, r, :kk] = True
     return idx, dist2.to(x.dtype), valid
+
+
+def _to_csr(coo: Tensor) -> Tensor:
+    """Coalesced COO to CSR, without torch's 'CSR support is in beta' warning on every call."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return coo.coalesce().to_sparse_csr()
 
 
 @dataclass
@@ -221,12 +229,14 @@ def graph_laplacian(
     keep = vals > 0
     rows, cols, vals = rows[keep], cols[keep], vals[keep]
     ij = torch.stack([torch.cat([rows, cols]), torch.cat([cols, rows])])
-    a = torch.sparse_coo_tensor(ij, torch.cat([vals, vals]), (b * n, b * n)).coalesce()
+    a = torch.sparse_coo_tensor(
+        ij, torch.cat([vals, vals]), (b * n, b * n), check_invariants=False
+    ).coalesce()
     ai, av = a.indices(), a.values()
     deg = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av)
     inv_sqrt = torch.where(deg > 0, deg.clamp_min(torch.finfo(dtype).tiny).rsqrt(), 0.0)
     av = av * inv_sqrt[ai[0]] * inv_sqrt[ai[1]]
-    adj = torch.sparse_coo_tensor(ai, av, (b * n, b * n)).coalesce().to_sparse_csr()
+    adj = _to_csr(torch.sparse_coo_tensor(ai, av, (b * n, b * n), check_invariants=False))
     if laplacian == "reference":
         diag = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av).reshape(b, n)
     else:
@@ -405,7 +415,7 @@ def _select(lap: GraphLaplacian, sel: Tensor) -> GraphLaplacian:
     shift = (new_pos[item[keep]] - item[keep]) * n
     ij = ij[:, keep] + shift[None]
     nb = sel.numel()
-    adj = torch.sparse_coo_tensor(ij, v[keep], (nb * n, nb * n)).coalesce().to_sparse_csr()
+    adj = _to_csr(torch.sparse_coo_tensor(ij, v[keep], (nb * n, nb * n), check_invariants=False))
     return GraphLaplacian(adj, lap.diag[sel], lap.mask[sel], lap.knn_idx[sel], lap.knn_valid[sel])
 
 

@@ -113,24 +113,32 @@ def _skew(t: np.ndarray) -> np.ndarray:
     return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
+def correct_to_epipolar(E: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Move point pairs ``(V, 2)`` x2 onto ``x1ᵀ E x0 = 0`` by optimal triangulation; ``(V, 4)``.
+
+    Uses ``cv2.correctMatches`` (Hartley & Sturm) with ``E`` as the fundamental matrix of
+    normalised coordinates.
+    """
+    c0, c1 = cv2.correctMatches(
+        E.astype(np.float64), p0[None].astype(np.float64), p1[None].astype(np.float64)
+    )
+    return np.concatenate([c0[0], c1[0]], 1)
+
+
 def virtual_correspondences(
     E: np.ndarray, hw: tuple[int, int], K0: np.ndarray, K1: np.ndarray, grid: int = 20
 ) -> np.ndarray:
     """Ground-truth virtual matches ``(grid², 4)`` in normalised coordinates.
 
     A ``grid x grid`` lattice of pixels in each image, normalised by ``K^{-1}``, then moved
-    onto the true epipolar geometry (``x1ᵀ E x0 = 0``) by optimal triangulation
-    (``cv2.correctMatches``).
+    onto the true epipolar geometry (:func:`correct_to_epipolar`).
     """
     h, w = hw
     u, v = np.meshgrid(np.linspace(0, w - 1, grid), np.linspace(0, h - 1, grid))
     pix = np.c_[u.ravel(), v.ravel(), np.ones(grid * grid)]
     p0 = (pix @ np.linalg.inv(K0).T)[:, :2]
     p1 = (pix @ np.linalg.inv(K1).T)[:, :2]
-    c0, c1 = cv2.correctMatches(
-        E.astype(np.float64), p0[None].astype(np.float64), p1[None].astype(np.float64)
-    )
-    return np.concatenate([c0[0], c1[0]], 1)
+    return correct_to_epipolar(E, p0, p1)
 
 
 def _sample_static(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, Any]:

@@ -1,0 +1,10 @@
+# OANet HDF5 dumps (sun3d-sift-2000-{train,val,test}.hdf5 in data.root); see data/README.md
+_target_: lmc_kornia.data.OANetDataModule
+root: null
+name: sun3d
+batch_size: 32
+num_workers: 4
+label_rule: oanet        # ys < 1e-4; "reference": mean point-to-epipolar-line distance < 1e-2
+threshold: null
+max_points: null
+seed: 0

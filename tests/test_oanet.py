@@ -1,0 +1,110 @@
+"""OANet HDF5 dumps (data=yfcc|sun3d): a tiny file in the OANet schema, made here, trains a few steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from lmc_kornia.data import OANetDataModule, OANetPairs, SyntheticConfig, sample_pair
+from lmc_kornia.data.oanet import point_to_line_distance
+from lmc_kornia.losses import symmetric_epipolar_distance
+
+from .test_train import TINY, _compose
+
+
+def _skew(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def write_dump(
+    path: Path, n_pairs: int, seed: int = 0, drop: str | None = None, bad_shape: bool = False
+) -> None:
+    import torch
+
+    groups = ["xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s"]
+    with h5py.File(path, "w") as f:
+        g = {name: f.create_group(name) for name in groups if name != drop}
+        for i in range(n_pairs):
+            it = sample_pair(seed * 1000 + i, SyntheticConfig(n_range=(80, 150)))
+            xs = it["xs"].astype(np.float64)
+            e = _skew(it["t"].astype(np.float64)) @ it["R"].astype(np.float64)
+            t = torch.from_numpy(xs)[None]
+            ys = symmetric_epipolar_distance(t[..., :2], t[..., 2:], torch.from_numpy(e)[None])[0].numpy()
+            k = str(i)
+            data = {
+                "xs": xs[None] if not bad_shape else xs[None, :, :3],
+                "ys": ys[:, None],
+                "Rs": it["R"],
+                "ts": it["t"][:, None],
+                "ratios": np.ones((len(xs), 1)),
+                "mutuals": np.ones((len(xs), 1)),
+                "cx1s": np.zeros(1),
+                "cy1s": np.zeros(1),
+                "cx2s": np.zeros(1),
+                "cy2s": np.zeros(1),
+                "f1s": np.ones(1),
+                "f2s": np.ones(1),
+            }
+            for name, grp in g.items():
+                grp.create_dataset(k, data=np.asarray(data[name], dtype=np.float32))
+
+
+@pytest.fixture
+def dumps(tmp_path):
+    for i, split in enumerate(("train", "val", "test")):
+        write_dump(tmp_path / f"yfcc-sift-2000-{split}.hdf5", 4, seed=i)
+    return tmp_path
+
+
+def test_reader_labels_and_virtual_matches(dumps):
+    ds = OANetPairs(dumps / "yfcc-sift-2000-train.hdf5")
+    assert len(ds) == 4
+    item = ds[0]
+    assert item["xs"].shape[1] == 4 and item["virtual"].shape == (400, 4)
+    ref = OANetPairs(dumps / "yfcc-sift-2000-train.hdf5", label_rule="reference")[0]
+    # both rules agree on the clean synthetic inliers/outliers for most rows
+    assert (item["labels"] == ref["labels"]).mean() > 0.9
+    e = _skew(item["t"].astype(np.float64)) @ item["R"].astype(np.float64)
+    assert point_to_line_distance(item["virtual"].astype(np.float64), e).max() < 1e-4  # float32 storage
+
+
+def test_trains_a_few_steps_through_data_yfcc(dumps, tmp_path):
+    from lmc_kornia.train import run
+
+    cfg = _compose(
+        [
+            "data=yfcc",
+            f"data.root={dumps}",
+            "data.num_workers=0",
+            *[o for o in TINY if not o.startswith(("data.n_range", "data.val_size"))],
+            "trainer.max_steps=3",
+            "trainer.val_check_interval=3",
+        ],
+        tmp_path / "run",
+    )
+    summary = run(cfg)
+    assert summary["global_step"] == 3 and "f1" in summary["model"]
+
+
+def test_experiment_yfcc_composes():
+    cfg = _compose(["+experiment=yfcc", "data.root=/nowhere"])
+    assert cfg.data._target_.endswith("OANetDataModule") and cfg.trainer.max_steps == 500_000
+    assert _compose(["+experiment=sun3d"]).data.name == "sun3d"
+
+
+def test_errors_name_file_and_key(tmp_path):
+    with pytest.raises(FileNotFoundError, match="yfcc-sift-2000-train.hdf5"):
+        OANetDataModule(root=str(tmp_path)).dataset("train")
+    write_dump(tmp_path / "nors.hdf5", 2, drop="Rs")
+    with pytest.raises(KeyError, match=r"nors.hdf5: missing group 'Rs'"):
+        OANetPairs(tmp_path / "nors.hdf5")
+    write_dump(tmp_path / "bad.hdf5", 2, bad_shape=True)
+    with pytest.raises(ValueError, match=r"bad.hdf5: xs/0 must have shape"):
+        OANetPairs(tmp_path / "bad.hdf5")[0]
+    with pytest.raises(ValueError, match="data.root"):
+        OANetDataModule(root=None)
+    with pytest.raises(ValueError, match="label_rule"):
+        OANetPairs(tmp_path / "bad.hdf5", label_rule="magic")
