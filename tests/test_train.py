@@ -220,3 +220,15 @@ def test_lr_schedule_matches_reference():
     assert step_decay(200_000, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(0.5)
     assert step_decay(239_999, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(0.25)
     assert step_decay(10**7, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(1e-2)
+
+
+@pytest.mark.parametrize("script", ["lmc-train", "lmc-eval"])
+def test_console_scripts_find_the_packaged_configs(script, tmp_path):
+    import shutil
+
+    exe = shutil.which(script) or str(Path(sys.executable).parent / script)
+    if not Path(exe).exists():
+        pytest.skip(f"{script} is not installed")
+    res = subprocess.run([exe, "--cfg", "job"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "_target_: lmc_kornia.data.SyntheticDataModule" in res.stdout

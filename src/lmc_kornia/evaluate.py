@@ -111,15 +111,15 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                         )
                     res[name]["pose_err"].append(err)
     summary: dict[str, Any] = {}
-    for name, r in res.items():
-        s = {k: float(np.mean(v)) for k, v in r.items() if k not in ("pose_err",) and v}
-        if r["pose_err"]:
-            for t, v in zip((5, 10, 20), pose_auc(r["pose_err"]), strict=True):
-                s[f"auc@{t}"] = v
-            for t, v in zip((5, 10, 20), pose_map(r["pose_err"]), strict=True):
-                s[f"map@{t}"] = v
-        s["per_pair_pose_err"] = r["pose_err"]
-        summary[name] = s
+    for name, lists in res.items():
+        row: dict[str, Any] = {k: float(np.mean(v)) for k, v in lists.items() if k != "pose_err" and v}
+        if lists["pose_err"]:
+            for t, v in zip((5, 10, 20), pose_auc(lists["pose_err"]), strict=True):
+                row[f"auc@{t}"] = v
+            for t, v in zip((5, 10, 20), pose_map(lists["pose_err"]), strict=True):
+                row[f"map@{t}"] = v
+        row["per_pair_pose_err"] = lists["pose_err"]
+        summary[name] = row
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(

@@ -46,6 +46,8 @@ _CDIST_CHUNK_ELEMS = 1 << 24
 _KDTREE_MIN_N = 256
 # the first filter damps [0.1 λ_max, λ_max]: the wanted end of a kNN-graph spectrum lies far below
 _FIRST_CUT = 0.1
+# extra block columns beyond k_e: a wider gap to the cut speeds convergence up
+_OVERSAMPLE = 0.5
 
 
 def knn_graph(xs: Tensor, knn: int = 8, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -114,8 +116,9 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
             continue
         d, j = cKDTree(xn[i, rows]).query(xn[i, rows], k=kk, workers=-1)
         d, j = d.reshape(len(rows), kk), j.reshape(len(rows), kk)
-        r = torch.from_numpy(rows)
-        idx[i, r, :kk] = torch.from_numpy(rows[j])
+        # an item without padding takes plain slices: scattered writes are slow
+        r = slice(0, n) if len(rows) == n else torch.from_numpy(rows)
+        idx[i, r, :kk] = torch.from_numpy(j if len(rows) == n else rows[j])
         dist2[i, r, :kk] = torch.from_numpy(d**2)
         valid[i, r, :kk] = True
     return idx, dist2.to(x.dtype), valid
@@ -236,7 +239,7 @@ def graph_laplacian(
     deg = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av)
     inv_sqrt = torch.where(deg > 0, deg.clamp_min(torch.finfo(dtype).tiny).rsqrt(), 0.0)
     av = av * inv_sqrt[ai[0]] * inv_sqrt[ai[1]]
-    adj = _to_csr(torch.sparse_coo_tensor(ai, av, (b * n, b * n), check_invariants=False))
+    adj = _to_csr(torch.sparse_coo_tensor(ai, av, (b * n, b * n), check_invariants=False, is_coalesced=True))
     if laplacian == "reference":
         diag = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av).reshape(b, n)
     else:
@@ -285,7 +288,7 @@ def _eigs_chebyshev(
     lap_f = lap.to(filter_dtype or lap.diag.dtype)
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
-    p = min(int(lap.mask.sum(1).min()), k_e + max(8, k_e // 2))
+    p = min(int(lap.mask.sum(1).min()), k_e + max(8, int(_OVERSAMPLE * k_e)))
     gen = torch.Generator(device="cpu").manual_seed(seed)
     x = torch.randn(b, n, p, generator=gen, dtype=dtype).to(dev)
     x = x * lap.mask.unsqueeze(-1)

@@ -60,6 +60,7 @@ class MaskedBatchNorm(nn.BatchNorm1d):
         var = (centred.square() * w).sum((0, 2)) / cnt
         if self.track_running_stats and self.running_mean is not None and self.running_var is not None:
             with torch.no_grad():
+                assert self.num_batches_tracked is not None
                 self.num_batches_tracked += 1
                 mom = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
                 unbiased = var * cnt / (cnt - 1).clamp_min(1.0)

@@ -107,6 +107,7 @@ class PoseAUC(Metric):
     """
 
     full_state_update = False
+    errors: list[Tensor]
 
     def __init__(self, thresholds: Sequence[float] = (5, 10, 20), **kwargs) -> None:
         super().__init__(**kwargs)

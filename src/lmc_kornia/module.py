@@ -72,14 +72,18 @@ class LMCLightningModule(L.LightningModule):
         self.save_hyperparameters()
         self.net = LMCNet(**(model or {}))
         self.threshold = threshold
-        self.metrics = torch.nn.ModuleDict(
+        self.metrics: Any = torch.nn.ModuleDict(
             {stage: _cls_metrics(threshold) for stage in ("train_", "val_", "test_")}
         )
-        self.lmf_metrics = torch.nn.ModuleDict({s: _cls_metrics(0.5) for s in ("val_", "test_")})
-        self.pose = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
-        self.lmf_pose = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
+        self.lmf_metrics: Any = torch.nn.ModuleDict({s: _cls_metrics(0.5) for s in ("val_", "test_")})
+        self.pose: Any = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
+        self.lmf_pose: Any = torch.nn.ModuleDict({s: PoseAUC() for s in ("val_", "test_")})
         self.lmf_conf = dict(lmf) if lmf else None
         self._lmf_cache: dict[tuple, Tensor] = {}
+
+    @property
+    def _hp(self) -> Any:
+        return self.hparams
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.net(
@@ -98,19 +102,19 @@ class LMCLightningModule(L.LightningModule):
         loss = loss_cls
         has_pose = batch["has_pose"]
         use_geom = (
-            self.hparams.geom_loss_weight > 0
+            self._hp.geom_loss_weight > 0
             and "virtual" in batch
             and bool(has_pose.any())
-            and (stage != "train" or self.global_step >= self.hparams.geom_loss_start)
+            and (stage != "train" or self.global_step >= self._hp.geom_loss_start)
         )
         loss_geom = torch.zeros((), device=logits.device)
         if use_geom:
             sel = has_pose
             loss_geom = geometric_loss(
-                logits[sel], batch["xs"][sel], batch["virtual"][sel], self.hparams.geom_clamp, mask[sel]
+                logits[sel], batch["xs"][sel], batch["virtual"][sel], self._hp.geom_clamp, mask[sel]
             )
             if stage == "train":
-                loss = loss + self.hparams.geom_loss_weight * loss_geom
+                loss = loss + self._hp.geom_loss_weight * loss_geom
         bs = int(mask.shape[0])
         self.log(f"{stage}/loss", loss, batch_size=bs, prog_bar=stage == "train", sync_dist=stage != "train")
         self.log(f"{stage}/loss_cls", loss_cls, batch_size=bs, sync_dist=stage != "train")
@@ -187,7 +191,7 @@ class LMCLightningModule(L.LightningModule):
         self.last_test = self._log_metrics("test")
 
     def configure_optimizers(self) -> Any:
-        hp = self.hparams
+        hp = self._hp
         opt = torch.optim.Adam(self.parameters(), lr=hp.lr)
 
         def schedule(step: int) -> float:

@@ -79,7 +79,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     start = time.perf_counter()
     trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
     wall = time.perf_counter() - start
-    if trainer.fast_dev_run:
+    if getattr(trainer, "fast_dev_run", False):
         return {"fast_dev_run": True, "global_step": trainer.global_step}
     best = next(
         (c.best_model_path for c in callbacks if hasattr(c, "best_model_path") and c.best_model_path), ""

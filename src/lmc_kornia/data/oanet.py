@@ -122,10 +122,9 @@ class OANetPairs(Dataset):
         e = _skew(t) @ r
         if self.label_rule == "oanet":
             ys = self._read("ys", key)
-            ys = ys.reshape(len(xs), -1)[:, 0] if ys.size >= len(xs) else None
-            if ys is None:
-                raise ValueError(f"{self.path}: ys/{key} must have n = {len(xs)} rows")
-            labels = np.where(ys < self.threshold, 1.0, -1.0)
+            if ys.size < len(xs):
+                raise ValueError(f"{self.path}: ys/{key} must have n = {len(xs)} rows, got shape {ys.shape}")
+            labels = np.where(ys.reshape(len(xs), -1)[:, 0] < self.threshold, 1.0, -1.0)
         else:
             labels = np.where(point_to_line_distance(xs, e) < self.threshold, 1.0, -1.0)
         if self.max_points is not None and len(xs) > self.max_points:

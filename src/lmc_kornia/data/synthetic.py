@@ -22,7 +22,7 @@ training stream endless and reproducible:
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import cv2
@@ -384,8 +384,10 @@ class SyntheticDataModule(L.LightningDataModule):
         unknown = set(generator) - known
         if unknown:
             raise ValueError(f"unknown synthetic data options {sorted(unknown)}; known: {sorted(known)}")
-        gen = {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in generator.items()}
-        self.cfg = SyntheticConfig(**gen)
+        gen: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list | tuple) else v for k, v in generator.items()
+        }
+        self.cfg = replace(SyntheticConfig(), **gen)
         self.batch_size, self.num_workers, self.val_size, self.seed = batch_size, num_workers, val_size, seed
         self.eig = dict(eig) if eig else None
         if self.cfg.mode not in ("static", "dynamic"):

@@ -1,0 +1,1 @@
+"""Hydra configs of lmc_kornia (a package so that console scripts and installed wheels find them)."""
