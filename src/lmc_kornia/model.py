@@ -211,14 +211,10 @@ class LMCNet(nn.Module):
         xs = masked_fill_rows(xs, m)
         knn_mask = None if bool(m.all()) else m
         with torch.no_grad():
+            # float64 for both: eigenpairs need it, and CG on I + ηL (condition <= 1 + 2η·max deg)
+            # then reaches its 1e-8 tolerance in a few dozen steps instead of stalling in float32
             lap = graph_laplacian(
-                xs,
-                c["knn"],
-                c["sigma"],
-                c["min_weight"],
-                m,
-                c["laplacian"],
-                dtype=torch.float64 if c["spectral"] == "eig" else xs.dtype,
+                xs, c["knn"], c["sigma"], c["min_weight"], m, c["laplacian"], dtype=torch.float64
             )
         if c["spectral"] == "solve":
             smoother = Smoother(laplacian=lap)

@@ -83,7 +83,8 @@ class LMCRefiner(nn.Module):
     Args:
         pretrained: None (random weights), a known name (:func:`known_weights`) or a path to a
             checkpoint in our format or the authors'.
-        threshold: inlier threshold on ``sigmoid(logit)`` (0.95 as the reference).
+        threshold: inlier threshold on ``sigmoid(logit)`` (0.95 as the reference); with
+            ``pretrained`` this value is used, :meth:`from_pretrained` takes the checkpoint's.
         normalization: ``"intrinsics"`` or ``"image"`` (see the module docstring); a loaded
             checkpoint's own value wins.
         **model_conf: :class:`~lmc_kornia.model.LMCNet` options (ignored with ``pretrained``).
