@@ -85,9 +85,18 @@ class NormActConv(nn.Module):
         self.conv = nn.Conv1d(c_in, c_out, 1)
 
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
+        bn = self.bn
+        if self.in_eps is not None and mask is None and not bn.training and x.shape[-1] > 1:
+            # eval: BN is a fixed affine map, folded into the instance norm's affine (one pass less)
+            assert bn.running_mean is not None and bn.running_var is not None
+            scale = torch.rsqrt(bn.running_var + bn.eps)
+            weight = scale if bn.weight is None else bn.weight * scale
+            bias = -bn.running_mean * weight if bn.bias is None else bn.bias - bn.running_mean * weight
+            y = F.instance_norm(x, weight=weight.to(x.dtype), bias=bias.to(x.dtype), eps=self.in_eps)
+            return self.conv(F.relu(y, inplace=True))
         if self.in_eps is not None:
             x = instance_norm(x, mask, self.in_eps)
-        return self.conv(F.relu(self.bn(x, mask)))
+        return self.conv(F.relu(bn(x, mask)))
 
 
 class ContextNorm(nn.Module):
