@@ -6,8 +6,8 @@ trained on), ``LMCRefiner``, then ``cv2.findEssentialMat`` (RANSAC) on the kept 
 Prints how many matches were kept and the pose error against the ground truth, and writes
 a PNG of the matches coloured by inlier probability (green = inlier, red = outlier).
 
-``--matcher loftr`` runs kornia ``LoFTR(pretrained=None)`` and ``--matcher lightglue`` a
-kornia ``LightGlue`` with random weights instead (no weights can be downloaded offline):
+``--matcher loftr`` runs kornia ``LoFTR(pretrained=None)`` and ``--matcher lightglue`` kornia's
+``LightGlueMatcher`` with random weights instead (no weights can be downloaded offline):
 they prove the plumbing of LoFTR's flat outputs and of LightGlue's scores, not accuracy.
 
 Usage::
@@ -77,29 +77,34 @@ def loftr_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tensor]:
         return loftr({"image0": t(im0), "image1": t(im1)})
 
 
+def offline_lightglue_matcher() -> KF.LightGlueMatcher:
+    """kornia's ``LightGlueMatcher`` with random weights (its constructor downloads the trained ones)."""
+    matcher = KF.LightGlueMatcher.__new__(KF.LightGlueMatcher)
+    KF.GeometryAwareDescriptorMatcher.__init__(matcher, "sift")
+    matcher.feature_name, matcher.params = "sift", {}
+    matcher.matcher = KF.LightGlue(None, input_dim=128, filter_threshold=0.0)
+    return matcher.eval()
+
+
 def lightglue_matches(im0: np.ndarray, im1: np.ndarray) -> dict[str, torch.Tensor]:
     sift = cv2.SIFT_create(nfeatures=1000)
     kp0, d0 = sift.detectAndCompute(im0, None)
     kp1, d1 = sift.detectAndCompute(im1, None)
-    lg = KF.LightGlue(None, input_dim=128, filter_threshold=0.0).eval()
-    p0 = torch.tensor([k.pt for k in kp0], dtype=torch.float32)[None]
-    p1 = torch.tensor([k.pt for k in kp1], dtype=torch.float32)[None]
-    feats = {
-        "image0": {
-            "keypoints": p0,
-            "descriptors": torch.from_numpy(d0)[None],
-            "image_size": torch.tensor([[im0.shape[1], im0.shape[0]]]),
-        },  # LightGlue's (W, H)
-        "image1": {
-            "keypoints": p1,
-            "descriptors": torch.from_numpy(d1)[None],
-            "image_size": torch.tensor([[im1.shape[1], im1.shape[0]]]),
-        },
-    }
+
+    def lafs(kps: list) -> torch.Tensor:
+        xy = torch.tensor([k.pt for k in kps], dtype=torch.float32)[None]
+        scale = torch.tensor([k.size for k in kps], dtype=torch.float32)[None, :, None, None]
+        ori = torch.tensor([k.angle for k in kps], dtype=torch.float32)[None, :, None]
+        return KF.laf_from_center_scale_ori(xy, scale, ori)
+
+    lafs0, lafs1 = lafs(kp0), lafs(kp1)
     with torch.no_grad():
-        out = lg(feats)
-    m = out["matches"][0]
-    return {"keypoints0": p0[0, m[:, 0]], "keypoints1": p1[0, m[:, 1]], "confidence": out["scores"][0]}
+        scores, idxs = offline_lightglue_matcher()(
+            torch.from_numpy(d0), torch.from_numpy(d1), lafs0, lafs1, hw1=im0.shape[:2], hw2=im1.shape[:2]
+        )
+    k0, k1 = KF.get_laf_center(lafs0)[0], KF.get_laf_center(lafs1)[0]
+    # LightGlue's scores (higher is better) ride along as 'confidence'; the refiner never overwrites it
+    return {"keypoints0": k0[idxs[:, 0]], "keypoints1": k1[idxs[:, 1]], "confidence": scores[:, 0]}
 
 
 def main() -> int:
