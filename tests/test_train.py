@@ -61,13 +61,14 @@ def test_every_experiment_is_there():
         "lmcnet_f",
         "yfcc",
         "sun3d",
+        "detrac",
     }
     assert expected <= set(EXPERIMENTS)
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
-    # the dataset experiments (yfcc, sun3d) train on synthetic pairs here: no dumps in CI
+    # the dataset experiments (yfcc, sun3d, detrac) train on synthetic pairs here: no datasets in CI
     cfg = _compose(
         [f"+experiment={experiment}", "data=synthetic", "+trainer.fast_dev_run=true", *TINY], tmp_path
     )

@@ -1,5 +1,6 @@
-"""Data for LMCNet: synthetic two-view pairs (the default), OANet dumps, padded batching."""
+"""Data for LMCNet: synthetic pairs (the default), OANet dumps, prepared caches, padded batching."""
 
+from lmc_kornia.data.cache import PreparedDataModule, PreparedPairs
 from lmc_kornia.data.collate import pad_collate
 from lmc_kornia.data.oanet import OANetDataModule, OANetPairs
 from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticDataModule, sample_pair
@@ -7,6 +8,8 @@ from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticDataModule, samp
 __all__ = [
     "OANetDataModule",
     "OANetPairs",
+    "PreparedDataModule",
+    "PreparedPairs",
     "SyntheticConfig",
     "SyntheticDataModule",
     "pad_collate",

@@ -1,0 +1,191 @@
+"""python -m lmc_kornia.prepare on real frames, the cache format, and data=detrac|pairs."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+from lmc_kornia.data import PreparedDataModule, PreparedPairs
+from lmc_kornia.data.cache import open_cache, write_pair
+from lmc_kornia.data.detrac import read_detrac_xml
+from lmc_kornia.prepare import prepare
+
+from .test_train import CONF, TINY, _compose
+
+DETRAC = "ua_detrac_MVI_20011"
+
+
+def _cfg(**kw):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("prepare", overrides=[f"{k}={v}" for k, v in {"progress": "false", **kw}.items()])
+
+
+def _contents(path):
+    with h5py.File(path, "r") as f:
+        return {f"{n}/{k}": np.asarray(f["pairs"][n][k]) for n in f["pairs"] for k in f["pairs"][n]}
+
+
+@pytest.mark.realdata
+def test_detrac_labels_follow_the_boxes(data_dir, tmp_path):
+    out = tmp_path / "detrac.h5"
+    assert prepare(_cfg(source="detrac", root=data_dir / DETRAC, output=out)) == {"written": 3, "skipped": 0}
+    seq = read_detrac_xml(data_dir / DETRAC / "MVI_20011_v3.xml")
+    with h5py.File(out, "r") as f:
+        g = f["pairs"]["MVI_20011_00001_00002"]
+        px, lab = np.asarray(g["pixels"]), np.asarray(g["labels"])
+        assert g["image_feats"].shape == (len(px), 134) and len(px) > 1000
+
+    # an independent, point-by-point reading of the boxes
+    def owner(p, frame):
+        ids, boxes = seq.frames[frame]
+        hits = [(b[2] - b[0]) * (b[3] - b[1]) for b in boxes]
+        inside = [i for i, b in enumerate(boxes) if b[0] <= p[0] <= b[2] and b[1] <= p[1] <= b[3]]
+        return int(ids[min(inside, key=lambda i: hits[i])]) if inside else -1
+
+    def ignored(p):
+        return any(b[0] <= p[0] <= b[2] and b[1] <= p[1] <= b[3] for b in seq.ignored)
+
+    for i in range(0, len(px), 7):
+        o0, o1 = owner(px[i, :2], 1), owner(px[i, 2:], 2)
+        expected = (
+            0.0
+            if (o0 < 0 and o1 < 0) or ignored(px[i, :2]) or ignored(px[i, 2:])
+            else (1.0 if o0 == o1 else -1.0)
+        )
+        assert lab[i] == expected, (i, px[i], o0, o1)
+    assert (lab == 1).sum() > 20 and (lab == -1).sum() > 20
+
+
+@pytest.mark.realdata
+def test_pairs_file_second_run_is_a_no_op_and_data_pairs_reads_it(data_dir, tmp_path):
+    out = tmp_path / "pairs.h5"
+    cfg = _cfg(
+        source="pairs", pairs_file=data_dir / "nerf_fox_a" / "pairs_with_gt.txt", output=out, max_pairs=2
+    )
+    assert prepare(cfg)["written"] == 2
+    before = _contents(out)
+    assert prepare(cfg) == {"written": 0, "skipped": 2}
+    after = _contents(out)
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
+    ds = PreparedPairs(out)
+    item = ds[0]
+    assert ds.source == "pairs" and item["xs"].shape[1] == 4 and item["virtual"].shape == (400, 4)
+    assert 0.2 < (item["labels"] > 0).mean() < 0.9
+    dm = PreparedDataModule(train=str(out), test=str(out), batch_size=2, num_workers=0)
+    assert dm.normalization == "intrinsics" and next(iter(dm.train_dataloader()))["has_pose"].all()
+
+
+@pytest.mark.realdata
+def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
+    common = [
+        "source=pairs",
+        f"pairs_file={data_dir / 'nerf_fox_a' / 'pairs_with_gt.txt'}",
+        "max_pairs=5",
+        "progress=false",
+        f"hydra.run.dir={tmp_path / 'h'}",
+    ]
+    ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
+    prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=ref))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lmc_kornia.prepare", *common, f"output={out}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.time() + 120
+        size = 0
+        while time.time() < deadline and proc.poll() is None:
+            now = out.stat().st_size if out.exists() else 0
+            if size and now > size:  # a pair beyond the first was flushed: stop it mid-run
+                break
+            size = now or size
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    with h5py.File(out, "r") as f:
+        partial = len([n for n in f["pairs"] if not n.endswith(".partial")])
+    assert partial < 5
+    result = prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=out))
+    assert result["skipped"] == partial and result["written"] == 5 - partial
+    a, b = _contents(ref), _contents(out)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_cache_errors_name_file_and_key_and_overwrite_nothing(tmp_path):
+    with pytest.raises(FileNotFoundError, match="prepared cache not found"):
+        PreparedPairs(tmp_path / "none.h5")
+    good = {
+        "pixels": np.zeros((3, 4)),
+        "labels": np.zeros(3),
+        "image_feats": np.zeros((3, 134)),
+        "geom_feats": np.zeros((3, 2)),
+        "hw0": np.array([10, 10]),
+        "hw1": np.array([10, 10]),
+    }
+    path = tmp_path / "c.h5"
+    with open_cache(path, "detrac") as f:
+        write_pair(f, "a", {k: v for k, v in good.items() if k != "labels"})
+    with pytest.raises(KeyError, match=r"c.h5: pair 'a' lacks dataset 'labels'"):
+        PreparedPairs(path)
+    path2 = tmp_path / "d.h5"
+    with open_cache(path2, "detrac") as f:
+        write_pair(f, "a", {**good, "pixels": np.zeros((3, 3))})
+    with pytest.raises(ValueError, match=r"d.h5: pairs/a/pixels must be \(n, 4\)"):
+        PreparedPairs(path2)
+    old = tmp_path / "old.h5"
+    with h5py.File(old, "w") as f:
+        f.attrs["schema_version"] = 0
+        f.attrs["source"] = "detrac"
+    stamp = old.read_bytes()
+    with pytest.raises(ValueError, match=r"old.h5: cache schema_version 0"):
+        open_cache(old, "detrac")
+    with pytest.raises(ValueError, match=r"old.h5: cache schema_version 0"):
+        PreparedPairs(old)
+    assert old.read_bytes() == stamp
+    with pytest.raises(ValueError, match="holds source 'detrac'"):
+        open_cache(path2, "pairs")
+
+
+def test_malformed_pairs_line_names_file_and_line(tmp_path):
+    bad = tmp_path / "pairs.txt"
+    bad.write_text("a.jpg b.jpg 0 0 1 2 3\n")
+    with pytest.raises(ValueError, match=r"pairs.txt:1: expected 38 fields"):
+        prepare(_cfg(source="pairs", pairs_file=bad, output=tmp_path / "x.h5"))
+
+
+@pytest.mark.realdata
+def test_data_detrac_trains_a_few_steps(data_dir, tmp_path):
+    from lmc_kornia.train import run
+
+    out = tmp_path / "detrac.h5"
+    prepare(_cfg(source="detrac", root=data_dir / DETRAC, output=out))
+    tiny = [o for o in TINY if not o.startswith(("data.n_range", "data.val_size"))]
+    cfg = _compose(
+        [
+            "+experiment=detrac",
+            f"data.train={out}",
+            f"data.test={out}",
+            "data.num_workers=0",
+            *tiny,
+            "trainer.max_steps=2",
+            "trainer.val_check_interval=2",
+            "lmf=null",
+        ],
+        tmp_path / "run",
+    )
+    summary = run(cfg)
+    assert summary["global_step"] == 2 and "f1" in summary["model"]
+    assert Path(tmp_path / "run" / "lmc_refiner.pt").is_file()
