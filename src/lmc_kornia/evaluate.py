@@ -1,7 +1,8 @@
 """``python -m lmc_kornia.evaluate`` (or ``lmc-eval``): compare pruners on the same matches.
 
-This first version evaluates on pairs from a DataModule (the synthetic generator by default)
-with exact ground truth. For each pruner (``none``, ``lmf``, ``lmcnet``) it reports
+This first version evaluates on pairs from a DataModule (the synthetic generator by default,
+or ``data=mismatch data.root=...`` for labelled putative sets) with exact ground truth. For each
+pruner (``none``, ``oracle`` = the labels, ``lmf``, ``lmcnet``) it reports
 precision, recall and F1 of the kept matches against the labels, and the relative-pose AUC
 of OpenCV's RANSAC essential matrix (``cv2.findEssentialMat`` on normalised coordinates,
 threshold 1e-3, confidence 0.99: the reference's SUN3D setting) on the kept matches, plus
@@ -12,6 +13,8 @@ Examples::
 
     python -m lmc_kornia.evaluate checkpoint=outputs/train/<run>/lmc_refiner.pt
     python -m lmc_kornia.evaluate pruners=[none,lmf] data.mode=static data.val_size=50
+    python -m lmc_kornia.evaluate data=mismatch data.root=../shared/data/rs_mismatch_sift \\
+        pruners=[none,oracle,lmf]
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from lmc_kornia.refiner import LMCRefiner
 
 log = logging.getLogger(__name__)
 
-PRUNERS = ("none", "lmf", "lmcnet")
+PRUNERS = ("none", "oracle", "lmf", "lmcnet")
 
 
 def ransac_pose(
@@ -71,10 +74,16 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
             raise ValueError("pruner 'lmcnet' needs checkpoint=<name or path> (e.g. a run's lmc_refiner.pt)")
         refiner = LMCRefiner.from_pretrained(cfg.checkpoint)
     dm = instantiate(cfg.data)
+    if refiner is not None and getattr(dm, "normalization", refiner.normalization) != refiner.normalization:
+        log.warning(
+            "the checkpoint expects %r coordinates but data gives %r; lmcnet results will be poor",
+            refiner.normalization,
+            dm.normalization,
+        )
     res: dict[str, dict[str, list[float]]] = {
         p: {"precision": [], "recall": [], "f1": [], "pose_err": [], "time_ms": []} for p in cfg.pruners
     }
-    for batch in dm.val_dataloader():
+    for batch in dm.test_dataloader():  # held-out pairs, never used for model selection
         for i in range(batch["xs"].shape[0]):
             m = batch["mask"][i]
             xs = batch["xs"][i, m][None]
@@ -83,6 +92,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 if name == "none":
                     kept = np.ones(len(labels), dtype=bool)
+                elif name == "oracle":  # the labels themselves: the upper bound of any pruner
+                    kept = labels > 0
                 elif name == "lmf":
                     kept = laplacian_motion_fitting(xs, **cfg.lmf)["inliers"][0].numpy()
                 else:

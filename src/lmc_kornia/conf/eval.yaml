@@ -14,9 +14,6 @@ ransac:
   threshold: 1.0e-3
   confidence: 0.99
 output_dir: ${hydra:runtime.output_dir}
-data:
-  val_size: 32
-  seed: 12345
 
 hydra:
   run:

@@ -2,10 +2,13 @@
 
 from lmc_kornia.data.cache import PreparedDataModule, PreparedPairs
 from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.mismatch import MismatchDataModule, MismatchPairs
 from lmc_kornia.data.oanet import OANetDataModule, OANetPairs
 from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticDataModule, sample_pair
 
 __all__ = [
+    "MismatchDataModule",
+    "MismatchPairs",
     "OANetDataModule",
     "OANetPairs",
     "PreparedDataModule",
