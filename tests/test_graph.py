@@ -181,3 +181,21 @@ def test_bad_inputs_raise():
         laplacian_eigs(torch.rand(1, 10, 4), mask=torch.ones(1, 9, dtype=torch.bool))
     with pytest.raises(ValueError, match="shapes do not agree"):
         spectral_smooth(torch.rand(1, 10, 2), torch.rand(1, 4), torch.rand(1, 11, 4), 1.0)
+
+
+def test_scipy_method_ignores_padding_rows():
+    xs = torch.rand(2, 300, 4, dtype=torch.float64)
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[1, 200:] = False
+    lam, u = laplacian_eigs(xs, 16, mask=mask, method="scipy")
+    lam1, u1 = laplacian_eigs(xs[1:, :200], 16, method="scipy")
+    torch.testing.assert_close(lam[1], lam1[0], atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u[1, :200]), _projector(u1[0]), atol=1e-6, rtol=0)
+    assert (u[1, 200:] == 0).all()
+
+
+def test_unconverged_eigenpairs_warn():
+    xs = torch.rand(1, 600, 4, dtype=torch.float64)
+    lap = graph_laplacian(xs)
+    with pytest.warns(RuntimeWarning, match="not converged"):
+        laplacian_eigenpairs(lap, 16, method="chebyshev", max_iter=1, degree=2, tol=1e-14)

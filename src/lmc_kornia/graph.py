@@ -294,9 +294,18 @@ def _eigs_chebyshev(
     x = x * lap.mask.unsqueeze(-1)
     upper = lap.upper_bound().clamp_min(1e-12).reshape(b, 1, 1) * 1.01
     theta, x, lx = _rayleigh_ritz(lap, x)
-    for it in range(max_iter):
+    for it in range(max_iter + 1):
         res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
         if bool((res <= tol * upper.reshape(b, 1)).all()):
+            break
+        if it == max_iter:
+            worst = float((res / upper.reshape(b, 1)).max())
+            warnings.warn(
+                f"laplacian eigenpairs: not converged after {max_iter} iterations "
+                f"(relative residual {worst:.2e} > tol {tol:.0e})",
+                RuntimeWarning,
+                stacklevel=3,
+            )
             break
         cut = theta[:, -1].reshape(b, 1, 1).clamp_max(upper * 0.99)
         if it == 0:
@@ -307,11 +316,6 @@ def _eigs_chebyshev(
     return theta[:, :k_e], x[..., :k_e]
 
 
-def _eigs_dense(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
-    vals, vecs = torch.linalg.eigh(lap.to_dense())
-    return vals[:, :k], vecs[..., :k]
-
-
 def _eigs_scipy(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
     import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
@@ -320,16 +324,20 @@ def _eigs_scipy(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
     coo = lap.adj.to_sparse_coo().coalesce().cpu()
     big = sp.csr_matrix((coo.values().double().numpy(), coo.indices().numpy()), shape=(b * n, b * n))
     diag = lap.diag.double().cpu().numpy()
+    mask = lap.mask.cpu().numpy()
     vals = np.zeros((b, k))
     vecs = np.zeros((b, n, k))
     for i in range(b):
-        lap_i = sp.diags(diag[i]) - big[i * n : (i + 1) * n, i * n : (i + 1) * n]
-        if k >= n - 1:
+        rows = np.flatnonzero(mask[i])  # padding rows are isolated nodes: leave them out
+        lap_i = (sp.diags(diag[i]) - big[i * n : (i + 1) * n, i * n : (i + 1) * n]).tocsr()[rows][:, rows]
+        kk = min(k, len(rows))
+        if kk >= len(rows) - 1:
             w, v = np.linalg.eigh(lap_i.toarray())
         else:
-            w, v = eigsh(lap_i, k=k, which="SA", tol=1e-10)
-        order = np.argsort(w)[:k]
-        vals[i], vecs[i] = w[order], v[:, order]
+            w, v = eigsh(lap_i, k=kk, which="SA", tol=1e-10)
+        order = np.argsort(w)[:kk]
+        vals[i, :kk] = w[order]
+        vecs[i][np.ix_(rows, np.arange(kk))] = v[:, order]
     return torch.from_numpy(vals), torch.from_numpy(vecs)
 
 
