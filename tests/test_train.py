@@ -233,3 +233,9 @@ def test_console_scripts_find_the_packaged_configs(script, tmp_path):
     res = subprocess.run([exe, "--cfg", "job"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "_target_: lmc_kornia.data.SyntheticDataModule" in res.stdout
+
+
+def test_repository_conf_is_the_packaged_conf():
+    root_conf = Path(__file__).resolve().parents[1] / "conf"
+    assert (root_conf / "train.yaml").is_file()
+    assert root_conf.resolve() == CONF.resolve()
