@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 
 from lmc_kornia.data import OANetDataModule, OANetPairs, SyntheticConfig, sample_pair
+from lmc_kornia.data.geometry import essential_from_pose
 from lmc_kornia.data.oanet import point_to_line_distance
 from lmc_kornia.losses import symmetric_epipolar_distance
 
 from .test_train import TINY, _compose
-
-
-def _skew(t):
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
 def write_dump(
@@ -30,7 +27,7 @@ def write_dump(
         for i in range(n_pairs):
             it = sample_pair(seed * 1000 + i, SyntheticConfig(n_range=(80, 150)))
             xs = it["xs"].astype(np.float64)
-            e = _skew(it["t"].astype(np.float64)) @ it["R"].astype(np.float64)
+            e = essential_from_pose(it["R"], it["t"])
             t = torch.from_numpy(xs)[None]
             ys = symmetric_epipolar_distance(t[..., :2], t[..., 2:], torch.from_numpy(e)[None])[0].numpy()
             k = str(i)
@@ -67,7 +64,7 @@ def test_reader_labels_and_virtual_matches(dumps):
     ref = OANetPairs(dumps / "yfcc-sift-2000-train.hdf5", label_rule="reference")[0]
     # both rules agree on the clean synthetic inliers/outliers for most rows
     assert (item["labels"] == ref["labels"]).mean() > 0.9
-    e = _skew(item["t"].astype(np.float64)) @ item["R"].astype(np.float64)
+    e = essential_from_pose(item["R"], item["t"])
     assert point_to_line_distance(item["virtual"].astype(np.float64), e).max() < 1e-4  # float32 storage
 
 

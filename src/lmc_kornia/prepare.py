@@ -42,7 +42,8 @@ from tqdm import tqdm
 
 from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
-from lmc_kornia.data.oanet import _skew, point_to_line_distance
+from lmc_kornia.data.geometry import essential_from_pose
+from lmc_kornia.data.oanet import point_to_line_distance
 from lmc_kornia.features import features_for_matches, opencv_sift_attributes
 
 log = logging.getLogger(__name__)
@@ -152,7 +153,7 @@ def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np
         data["labels"] = detrac_labels(seq, job["frame0"], job["frame1"], px)
     else:
         k0, k1, r, t = job["K0"], job["K1"], job["R"], job["t"]
-        f = np.linalg.inv(k1).T @ _skew(t) @ r @ np.linalg.inv(k0)
+        f = np.linalg.inv(k1).T @ essential_from_pose(r, t) @ np.linalg.inv(k0)
         dist = point_to_line_distance(px, f) if len(px) else np.zeros(0)
         data["labels"] = np.where(dist < cfg["label_threshold_px"], 1.0, -1.0)
         data.update(K0=k0, K1=k1, R=r, t=t)

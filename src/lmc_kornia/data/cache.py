@@ -19,11 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import h5py
-import lightning as L
 import numpy as np
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
-from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.base import SplitDataModule
+from lmc_kornia.data.geometry import essential_from_pose, pixels_to_camera, pixels_to_unit
+from lmc_kornia.data.oanet import normalized_virtual_grid
 
 SCHEMA_VERSION = 1
 REQUIRED = {"pixels": 2, "labels": 1, "image_feats": 2, "geom_feats": 2, "hw0": 1, "hw1": 1}
@@ -128,22 +129,13 @@ class PreparedPairs(Dataset):
         item: dict[str, Any] = {"labels": np.asarray(g["labels"], dtype=np.float32), "pixels": px}
         if "K0" in g:
             k0, k1 = np.asarray(g["K0"], dtype=np.float64), np.asarray(g["K1"], dtype=np.float64)
-            x0 = (np.c_[px[:, :2], np.ones(len(px))] @ np.linalg.inv(k0).T)[:, :2]
-            x1 = (np.c_[px[:, 2:], np.ones(len(px))] @ np.linalg.inv(k1).T)[:, :2]
+            x0, x1 = pixels_to_camera(px[:, :2], k0), pixels_to_camera(px[:, 2:], k1)
             r, t = np.asarray(g["R"]), np.asarray(g["t"]).reshape(3)
-            from lmc_kornia.data.oanet import _skew, normalized_virtual_grid
-
-            item.update(
-                R=r.astype(np.float32),
-                t=t.astype(np.float32),
-                virtual=normalized_virtual_grid(_skew(t / max(np.linalg.norm(t), 1e-12)) @ r).astype(
-                    np.float32
-                ),
-            )
+            virtual = normalized_virtual_grid(essential_from_pose(r, t))
+            item.update(R=r.astype(np.float32), t=t.astype(np.float32), virtual=virtual.astype(np.float32))
         else:
-            hw0, hw1 = np.asarray(g["hw0"]), np.asarray(g["hw1"])
-            x0 = px[:, :2] * (2.0 / (hw0[::-1] - 1)) - 1
-            x1 = px[:, 2:] * (2.0 / (hw1[::-1] - 1)) - 1
+            x0 = pixels_to_unit(px[:, :2], np.asarray(g["hw0"]))
+            x1 = pixels_to_unit(px[:, 2:], np.asarray(g["hw1"]))
         item["xs"] = np.concatenate([x0, x1], 1).astype(np.float32)
         if self.features:
             item["image_feats"] = np.asarray(g["image_feats"], dtype=np.float32)
@@ -151,7 +143,7 @@ class PreparedPairs(Dataset):
         return item
 
 
-class PreparedDataModule(L.LightningDataModule):
+class PreparedDataModule(SplitDataModule):
     """``data=detrac|pairs``: train/val/test caches written by ``python -m lmc_kornia.prepare``.
 
     Args:
@@ -168,33 +160,22 @@ class PreparedDataModule(L.LightningDataModule):
         batch_size: int = 16,
         num_workers: int = 2,
     ) -> None:
-        super().__init__()
+        super().__init__(batch_size, num_workers)
         if train is None and val is None and test is None:
             raise ValueError("data=detrac|pairs needs data.train / data.val / data.test cache paths")
         self.paths = {"train": train, "val": val or test, "test": test or val}
-        self.features, self.batch_size, self.num_workers = features, batch_size, num_workers
-        first = next(p for p in self.paths.values() if p)
+        self.features = features
+        first = Path(next(p for p in self.paths.values() if p))
+        if not first.is_file():
+            raise FileNotFoundError(f"prepared cache not found: {first} (run python -m lmc_kornia.prepare)")
+        with h5py.File(first, "r") as f:  # the source attribute only: the datasets validate the pairs
+            check_schema(f, first)
+            source = f.attrs.get("source")
         #: coordinates: image-size normalisation for DETRAC caches, K^{-1} for pairs caches
-        self.normalization = "image" if PreparedPairs(first).source == "detrac" else "intrinsics"
+        self.normalization = "image" if source == "detrac" else "intrinsics"
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+    def dataset(self, split: str) -> PreparedPairs:
         path = self.paths[split]
         if path is None:
             raise ValueError(f"no {split} cache given (data.{split}=...)")
-        return DataLoader(
-            PreparedPairs(path, self.features),
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            collate_fn=pad_collate,
-            persistent_workers=self.num_workers > 0,
-        )
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val", False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader("test", False)
+        return PreparedPairs(path, self.features)

@@ -19,6 +19,7 @@ import scipy.io as sio
 from torch.utils.data import DataLoader, Dataset
 
 from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.geometry import pixels_to_unit
 
 
 def read_mismatch_mat(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -80,8 +81,7 @@ class MismatchPairs(Dataset):
         px, labels = read_mismatch_mat(path)
         hw0, hw1 = self._hw(pid, "l"), self._hw(pid, "r")
         # MATLAB's 1-based pixel centres to 0-based before the [-1, 1] normalisation
-        x0 = (px[:, :2] - 1) * (2.0 / (hw0[::-1] - 1)) - 1
-        x1 = (px[:, 2:] - 1) * (2.0 / (hw1[::-1] - 1)) - 1
+        x0, x1 = pixels_to_unit(px[:, :2] - 1, hw0), pixels_to_unit(px[:, 2:] - 1, hw1)
         return {
             "xs": np.concatenate([x0, x1], 1).astype(np.float32),
             "labels": labels.astype(np.float32),

@@ -19,19 +19,15 @@ from pathlib import Path
 from typing import Any
 
 import h5py
-import lightning as L
 import numpy as np
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
-from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.base import SplitDataModule
+from lmc_kornia.data.geometry import essential_from_pose
 from lmc_kornia.data.synthetic import correct_to_epipolar
 
 OANET_GROUPS = ("xs", "ys", "Rs", "ts")
 LABEL_RULES = ("oanet", "reference")
-
-
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
 
 
 def point_to_line_distance(xs: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -119,7 +115,7 @@ class OANetPairs(Dataset):
                 f"{self.path}: Rs/{key} must be (3, 3) and ts/{key} (3, 1); got {r.shape}, {t.shape}"
             )
         t = t / max(np.linalg.norm(t), 1e-12)
-        e = _skew(t) @ r
+        e = essential_from_pose(r, t)
         if self.label_rule == "oanet":
             ys = self._read("ys", key)
             if ys.size < len(xs):
@@ -139,7 +135,7 @@ class OANetPairs(Dataset):
         }
 
 
-class OANetDataModule(L.LightningDataModule):
+class OANetDataModule(SplitDataModule):
     """LightningDataModule over ``{name}-sift-2000-{train,val,test}.hdf5`` in ``root``.
 
     Args:
@@ -163,33 +159,13 @@ class OANetDataModule(L.LightningDataModule):
         file_pattern: str = "{name}-sift-2000-{split}.hdf5",
         seed: int = 0,
     ) -> None:
-        super().__init__()
+        super().__init__(batch_size, num_workers)
         if root is None:
             raise ValueError(
                 f"data={name} needs data.root=<folder with {file_pattern.format(name=name, split='train')}>"
             )
         self.root, self.name, self.pattern = Path(root), name, file_pattern
-        self.batch_size, self.num_workers = batch_size, num_workers
         self.kw = {"label_rule": label_rule, "threshold": threshold, "max_points": max_points, "seed": seed}
 
     def dataset(self, split: str) -> OANetPairs:
         return OANetPairs(self.root / self.pattern.format(name=self.name, split=split), **self.kw)  # type: ignore[arg-type]
-
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
-        return DataLoader(
-            self.dataset(split),
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            collate_fn=pad_collate,
-            persistent_workers=self.num_workers > 0,
-        )
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val", False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader("test", False)

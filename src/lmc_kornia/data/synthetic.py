@@ -32,6 +32,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
 from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.geometry import essential_from_pose, pixels_to_camera, pixels_to_unit
 
 
 @dataclass
@@ -109,10 +110,6 @@ def _depths(rng: np.random.Generator, pix: np.ndarray, K: np.ndarray, cfg: Synth
     return depth
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-
-
 def correct_to_epipolar(E: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     """Move point pairs ``(V, 2)`` x2 onto ``x1ᵀ E x0 = 0`` by optimal triangulation; ``(V, 4)``.
 
@@ -136,9 +133,7 @@ def virtual_correspondences(
     h, w = hw
     u, v = np.meshgrid(np.linspace(0, w - 1, grid), np.linspace(0, h - 1, grid))
     pix = np.c_[u.ravel(), v.ravel(), np.ones(grid * grid)]
-    p0 = (pix @ np.linalg.inv(K0).T)[:, :2]
-    p1 = (pix @ np.linalg.inv(K1).T)[:, :2]
-    return correct_to_epipolar(E, p0, p1)
+    return correct_to_epipolar(E, pixels_to_camera(pix[:, :2], K0), pixels_to_camera(pix[:, :2], K1))
 
 
 def _sample_static(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, Any]:
@@ -185,10 +180,9 @@ def _sample_static(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, 
     order = rng.permutation(len(p0))
     p0, p1, labels, look_alike = p0[order], p1[order], labels[order], look_alike[order]
     roll = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
-    x0 = (np.c_[p0, np.ones(len(p0))] @ np.linalg.inv(K0).T)[:, :2]
-    x1 = (np.c_[p1, np.ones(len(p1))] @ np.linalg.inv(K1).T)[:, :2]
+    x0, x1 = pixels_to_camera(p0, K0), pixels_to_camera(p1, K1)
     t_unit = t / np.linalg.norm(t)
-    E = _skew(t_unit) @ R
+    E = essential_from_pose(R, t_unit)
     return {
         "xs": np.concatenate([x0, x1], 1).astype(np.float32),
         "labels": labels.astype(np.float32),
@@ -303,9 +297,8 @@ def _sample_dynamic(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str,
     P0, P1, labels = P0[order], P1[order], labels[order]
     P0 = np.clip(P0, 0, [w - 1, h - 1])
     P1 = np.clip(P1, 0, [w - 1, h - 1])
-    scale = np.array([2.0 / (w - 1), 2.0 / (h - 1)])
     return {
-        "xs": np.concatenate([P0 * scale - 1, P1 * scale - 1], 1).astype(np.float32),
+        "xs": np.concatenate([pixels_to_unit(P0, (h, w)), pixels_to_unit(P1, (h, w))], 1).astype(np.float32),
         "labels": labels.astype(np.float32),
         "hw": np.array(cfg.image_hw, dtype=np.float32),
         "boxes0": boxes_a.astype(np.float32),
