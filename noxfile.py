@@ -1,4 +1,4 @@
-"""nox sessions: ``tests`` (default), ``realdata``, ``lint``, ``typecheck``, ``bench``.
+"""nox sessions: ``tests`` (default), ``realdata``, ``lint``, ``typecheck``, ``bench``, ``eval_weights``.
 
 Every session that imports torch installs the CPU wheel ``torch==2.13.0`` first (it lies on
 this project's machines; a bare ``torch`` would pull a multi-GB CUDA build), then the project.
@@ -56,3 +56,10 @@ def bench(session: nox.Session) -> None:
     """Benchmarks of benchmarks/: prints one JSON document with ratios measured in one run."""
     _install(session)
     session.run("python", "benchmarks/bench_core.py", *session.posargs)
+
+
+@nox.session
+def eval_weights(session: nox.Session) -> None:
+    """The shipped weights vs every baseline on ../shared/data: docs/weights_eval.{md,json}."""
+    _install(session)
+    session.run("python", "benchmarks/eval_weights.py", *session.posargs)

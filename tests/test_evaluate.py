@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -26,13 +27,25 @@ def _cfg(overrides):
 def test_mismatch_benchmark_oracle_reproduces_the_labels(data_dir, tmp_path):
     root = data_dir / "rs_mismatch_sift"
     out = evaluate(
-        _cfg(["data=mismatch", f"data.root={root}", "pruners=[none,oracle,lmf]", f"output_dir={tmp_path}"])
+        _cfg(
+            [
+                "dataset=mismatch",
+                f"dataset.datamodule.root={root}",
+                "pruners=[none,oracle,lmf,adalam,ransac_only]",
+                f"output_dir={tmp_path}",
+                "progress=false",
+                "visualize=1",
+            ]
+        )
     )
     assert out["oracle"]["precision"] == 1.0 and out["oracle"]["recall"] == 1.0 and out["oracle"]["f1"] == 1.0
     assert out["none"]["recall"] == 1.0 and out["none"]["precision"] < 1.0
-    assert out["lmf"]["precision"] > out["none"]["precision"]
+    for name in ("lmf", "adalam", "ransac_only"):
+        assert out[name]["precision"] > out["none"]["precision"], name
     saved = json.loads((tmp_path / "results.json").read_text())
-    assert set(saved["results"]) == {"none", "oracle", "lmf"}
+    assert set(saved["results"]) == {"none", "oracle", "lmf", "adalam", "ransac_only"}
+    assert len(saved["results"]["lmf"]["per_pair"]) == saved["pairs"] == 28
+    assert len(list((tmp_path / "matches").glob("*.png"))) == 5
     px, labels = read_mismatch_mat(root / "mats" / "1.mat")
     assert px.shape[1] == 4 and set(np.unique(labels)) == {-1.0, 1.0}
     item = MismatchPairs(root)[0]
@@ -45,22 +58,207 @@ def test_synthetic_pose_evaluation_with_a_checkpoint(tmp_path):
         _cfg(
             [
                 f"checkpoint={ckpt}",
-                "data.val_size=3",
-                "data.n_range=[100,200]",
+                "dataset.datamodule.val_size=3",
+                "dataset.datamodule.n_range=[100,200]",
                 "lmf.k_e=16",
+                "progress=false",
                 f"output_dir={tmp_path}",
             ]
         )
     )
     assert set(out) == {"none", "lmf", "lmcnet"}
-    assert (
-        out["none"]["recall"] == 1.0 and "auc@10" in out["none"] and len(out["lmf"]["per_pair_pose_err"]) == 3
-    )
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert out["none"]["recall"] == 1.0 and "auc@10" in out["none"]
+    assert len([p["pose_err"] for p in saved["results"]["lmf"]["per_pair"]]) == 3
     assert (tmp_path / "results.md").read_text().startswith("| pruner |")
+    assert (tmp_path / "pose_accuracy.png").stat().st_size > 1000
 
 
 def test_bad_pruner_and_missing_checkpoint(tmp_path):
-    with pytest.raises(ValueError, match=r"unknown pruners \['magic'\]; known"):
+    with pytest.raises(ValueError, match=r"unknown pruners \['magic'\]; known: \['none', 'oracle', 'ratio'"):
         evaluate(_cfg(["pruners=[none,magic]", f"output_dir={tmp_path}"]))
     with pytest.raises(ValueError, match="needs checkpoint="):
         evaluate(_cfg(["pruners=[lmcnet]", f"output_dir={tmp_path}"]))
+
+
+def _pairs_cfg(data_dir, tmp_path, pruners, extra=()):
+    fox = data_dir / "nerf_fox_a"
+    return _cfg(
+        [
+            "dataset=pairs",
+            f"dataset.pairs_file={fox / 'pairs_with_gt.txt'}",
+            f"dataset.image_dir={fox}",
+            f"pruners=[{','.join(pruners)}]",
+            "max_pairs=3",
+            "features.resize_max=960",
+            "lmf.k_e=64",
+            f"cache_dir={tmp_path / 'cache'}",
+            f"output_dir={tmp_path / 'out'}",
+            "progress=false",
+            "visualize=1",
+            *extra,
+        ]
+    )
+
+
+@pytest.mark.realdata
+def test_pairs_pipeline_on_real_images_and_cache_reuse(data_dir, tmp_path):
+    out = evaluate(
+        _pairs_cfg(data_dir, tmp_path, ["none", "ratio", "mutual", "adalam", "ransac_only", "lmf"])
+    )
+    for name in ("ransac_only", "lmf"):
+        assert out[name]["auc@20"] > 0, name
+        # sane precision: clearly above the raw putatives', on a fair share of them
+        assert out[name]["precision"] > out["none"]["precision"] + 0.1 and out[name]["kept"] > 50, name
+    assert out["ratio"]["precision"] > out["none"]["precision"]
+    first = json.loads((tmp_path / "out" / "results.json").read_text())
+    lines = (data_dir / "nerf_fox_a" / "pairs_with_gt.txt").read_text().splitlines()[:3]
+    images = {name for line in lines for name in line.split()[:2]}
+    assert first["stages"]["features"] == {"computed": len(images), "cached": 6 - len(images)}
+    assert first["stages"]["matches"] == {"computed": 3, "cached": 0}
+    assert (tmp_path / "out" / "pose_accuracy.png").is_file()
+    assert len(list((tmp_path / "out" / "matches").glob("000_*.png"))) == 6
+    # a new pruner and another estimator: features and matches come from the cache
+    again = evaluate(_pairs_cfg(data_dir, tmp_path, ["oracle"], ["estimator.method=usac_magsac"]))
+    second = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert second["stages"]["features"] == {"computed": 0, "cached": 6}
+    assert second["stages"]["matches"] == {"computed": 0, "cached": 3}
+    assert again["oracle"]["precision"] == 1.0 and again["oracle"]["recall"] == 1.0
+    # the same kept counts from the cached matches as from fresh ones
+    kept_none = [p["n"] for p in first["results"]["none"]["per_pair"]]
+    assert [p["n"] for p in second["results"]["oracle"]["per_pair"]] == kept_none
+    # another matcher is another cache entry
+    evaluate(_pairs_cfg(data_dir, tmp_path, ["none"], ["matching.matcher=mnn"]))
+    third = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert third["stages"]["features"]["computed"] == 0 and third["stages"]["matches"]["computed"] == 3
+
+
+def test_pairs_input_errors_name_the_file_and_line(tmp_path):
+    eye3 = np.eye(3).ravel().astype(str).tolist()
+    good = " ".join(["a.png", "b.png", "0", "0", *eye3, *eye3, *np.eye(4).ravel().astype(str)])
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(good + "\n" + "a.png b.png 0 0 1 2 3\n")
+    base = [
+        "dataset=pairs",
+        f"dataset.pairs_file={pairs}",
+        f"cache_dir={tmp_path / 'c'}",
+        f"output_dir={tmp_path / 'o'}",
+        "pruners=[none]",
+        "progress=false",
+    ]
+    with pytest.raises(ValueError, match=rf"{pairs}:2: expected 38 fields"):
+        evaluate(_cfg(base))
+    pairs.write_text(good + "\n")
+    with pytest.raises(FileNotFoundError, match=r"image not found: .*a\.png"):
+        evaluate(_cfg(base))
+    with pytest.raises(ValueError, match="dataset.pairs_file"):
+        evaluate(_cfg(["dataset=pairs", f"output_dir={tmp_path}", "pruners=[none]"]))
+
+
+def test_pruners_that_need_descriptors_say_so(tmp_path):
+    with pytest.raises(ValueError, match=r"pruner 'ratio' needs 'ratio'.*dataset=pairs"):
+        evaluate(
+            _cfg(
+                [
+                    "pruners=[ratio]",
+                    "dataset.datamodule.val_size=1",
+                    "dataset.datamodule.n_range=[100,120]",
+                    f"output_dir={tmp_path}",
+                    "progress=false",
+                ]
+            )
+        )
+
+
+def test_robustness_study_adds_outliers_and_reports_them(tmp_path):
+    out_dir = tmp_path / "rob"
+    evaluate(
+        _cfg(
+            [
+                "+experiment=robustness",
+                "pruners=[none,lmf,oracle]",
+                "dataset.datamodule.val_size=3",
+                "dataset.datamodule.n_range=[200,300]",
+                "dataset.datamodule.outlier_ratio=[0.5,0.6]",
+                "lmf.k_e=32",
+                "robustness.extra_outliers=[0.0,1.0,3.0]",
+                f"output_dir={out_dir}",
+                "progress=false",
+            ]
+        )
+    )
+    rob = json.loads((out_dir / "robustness.json").read_text())
+    none = rob["extra_outliers"]["none"]
+    # keeping everything: precision falls as outliers are added, recall stays 1
+    assert none["0.0"]["precision"] > none["1.0"]["precision"] > none["3.0"]["precision"]
+    assert none["3.0"]["recall"] == 1.0 and rob["extra_outliers"]["oracle"]["3.0"]["f1"] == 1.0
+    # LMF prunes: it beats keeping everything once outliers dominate
+    assert rob["extra_outliers"]["lmf"]["3.0"]["f1"] > none["3.0"]["f1"]
+    assert sum(r["pairs"] for r in rob["by_outlier_ratio"]["none"]) == 9
+    assert (out_dir / "robustness.png").stat().st_size > 1000
+
+
+def test_prf_and_extra_outliers_by_hand():
+    from lmc_kornia.evaluate import prf, with_extra_outliers
+
+    labels = np.array([1, 1, -1, -1, 0, 1.0])
+    kept = np.array([1, 0, 1, 0, 1, 1], bool)
+    p, r, f = prf(kept, labels)  # scored kept: 1, -1, 1 -> tp 2 of 3 kept, 2 of 3 positives
+    assert (p, r) == (2 / 3, 2 / 3) and f == pytest.approx(2 / 3)
+    assert prf(np.zeros(6, bool), labels)[0] == 0.0
+    rec = {
+        "name": "x",
+        "norm": "image",
+        "xs": np.random.default_rng(0).uniform(-1, 1, (10, 4)),
+        "labels": np.ones(10),
+    }
+    aug = with_extra_outliers(rec, 0.5, np.random.default_rng(1))
+    assert (
+        aug["xs"].shape == (15, 4)
+        and (aug["labels"][10:] == -1).all()
+        and (aug["xs"][:10] == rec["xs"]).all()
+    )
+    lo, hi = rec["xs"].min(0), rec["xs"].max(0)
+    assert ((aug["xs"][10:] >= lo) & (aug["xs"][10:] <= hi)).all()
+
+
+def test_estimators_and_presets():
+    from omegaconf import OmegaConf
+
+    from lmc_kornia.data.synthetic import sample_pair
+    from lmc_kornia.evaluate import _threshold, estimate_pose
+    from lmc_kornia.metrics import pose_error_deg
+
+    pair = sample_pair(3)
+    good = pair["labels"] > 0
+    x = pair["xs"].astype(np.float64)[good]
+    rec = {"K0": pair["K0"], "K1": pair["K1"], "hw0": pair["hw"], "hw1": pair["hw"]}
+    base = {"threshold": None, "confidence": None, "yfcc_threshold_px": 1.0, "max_iters": 10000}
+    for method in ("ransac", "usac_magsac"):
+        est = OmegaConf.create({**base, "method": method, "preset": "sun3d", "threshold": 5e-3})
+        r, t, inl = estimate_pose(x[:, :2], x[:, 2:], rec, est)
+        err = pose_error_deg(
+            torch.from_numpy(r)[None],
+            torch.from_numpy(t)[None],
+            torch.from_numpy(pair["R"]).double()[None],
+            torch.from_numpy(pair["t"]).double()[None],
+        )
+        assert float(err[0]) < 5.0 and inl.mean() > 0.8, method
+    yf = OmegaConf.create({**base, "method": "ransac", "preset": "yfcc"})
+    thr, conf = _threshold(rec, yf)
+    f = pair["K0"][0, 0]
+    assert conf == 0.99999 and thr == pytest.approx(
+        1.0
+        / (
+            np.mean([pair["K0"][0, 0], pair["K0"][1, 1], pair["K1"][0, 0], pair["K1"][1, 1]])
+            * 1600
+            / max(pair["hw"])
+        )
+    )
+    assert thr < 1.0 / f
+    with pytest.raises(ValueError, match="estimator.method must be one of"):
+        estimate_pose(
+            x[:, :2], x[:, 2:], rec, OmegaConf.create({**base, "method": "lo-ransac", "preset": "sun3d"})
+        )
+    with pytest.raises(ValueError, match="estimator.preset"):
+        _threshold(rec, OmegaConf.create({**base, "method": "ransac", "preset": "kitti"}))

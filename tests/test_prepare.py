@@ -189,3 +189,59 @@ def test_data_detrac_trains_a_few_steps(data_dir, tmp_path):
     summary = run(cfg)
     assert summary["global_step"] == 2 and "f1" in summary["model"]
     assert Path(tmp_path / "run" / "lmc_refiner.pt").is_file()
+
+
+def _fake_oanet_raw(root, fox, split="test"):
+    """A raw OANet sequence of three nerf_fox_a photos with their true calibration."""
+    import pickle
+    import shutil
+
+    line = (fox / "pairs_with_gt.txt").read_text().splitlines()[0].split()
+    vals = np.array(line[4:], dtype=np.float64)
+    k, t01 = vals[:9].reshape(3, 3), vals[18:].reshape(4, 4)
+    d = root / "fox" / split
+    (d / "images").mkdir(parents=True)
+    (d / "calibration").mkdir()
+    names = [line[0], line[1], "images/0012.jpg"]
+    poses = [(np.eye(3), np.zeros(3)), (t01[:3, :3], t01[:3, 3]), (np.eye(3), np.array([1.0, 0, 0]))]
+    for i, (name, (r, t)) in enumerate(zip(names, poses, strict=True)):
+        shutil.copy(fox / name, d / "images" / f"{i}.jpg")
+        rel = k.copy()
+        rel[0, 2] -= (1080 - 1) * 0.5  # OANet: principal point relative to the image centre
+        rel[1, 2] -= (1920 - 1) * 0.5
+        with h5py.File(d / "calibration" / f"calibration_{i}.h5", "w") as f:
+            f["K"], f["R"], f["T"], f["imsize"] = rel, r, t.reshape(3, 1), np.array([[1080, 1920]])
+        np.savetxt(d / f"vis_{i}.txt", np.array([[0, 80, 10], [80, 0, 60], [10, 60, 0]])[i][None])
+    (d / "images.txt").write_text("".join(f"images/{i}.jpg\n" for i in range(3)))
+    (d / "calibration.txt").write_text("".join(f"calibration/calibration_{i}.h5\n" for i in range(3)))
+    (d / "visibility.txt").write_text("".join(f"vis_{i}.txt\n" for i in range(3)))
+    (root / "pairs").mkdir(exist_ok=True)
+    with open(root / "pairs" / "fox-te-1000-pairs.pkl", "wb") as fh:
+        pickle.dump([(0, 1)], fh)
+
+
+@pytest.mark.realdata
+def test_raw_oanet_release_equals_the_same_pair_from_a_pairs_file(data_dir, tmp_path):
+    from lmc_kornia.prepare import oanet_raw_jobs
+
+    fox = data_dir / "nerf_fox_a"
+    raw = tmp_path / "raw"
+    _fake_oanet_raw(raw, fox)
+    out = tmp_path / "raw.h5"
+    assert prepare(_cfg(source="oanet_raw", root=raw, output=out))["written"] == 1
+    ref = tmp_path / "ref.h5"
+    pairs_file = fox / "pairs_with_gt.txt"
+    prepare(_cfg(source="pairs", pairs_file=pairs_file, image_dir=fox, output=ref, max_pairs=1))
+    a, b = _contents(out), _contents(ref)
+    (ka,), (kb,) = {k.split("/")[0] for k in a}, {k.split("/")[0] for k in b}
+    assert ka == "fox_00000_00001"
+    for key in ("pixels", "labels", "K0", "K1", "R", "t", "image_feats"):
+        np.testing.assert_allclose(a[f"{ka}/{key}"], b[f"{kb}/{key}"], atol=1e-5, err_msg=key)
+    assert PreparedDataModule(test=str(out)).normalization == "intrinsics"
+    # train/val splits: pairs from the co-visibility rows above vis_threshold
+    _fake_oanet_raw(raw, fox, split="train")
+    cfg = _cfg(source="oanet_raw", root=raw, split="train", vis_threshold=50, output=out)
+    assert [j["name"] for j in oanet_raw_jobs(cfg)] == ["fox_00000_00001", "fox_00001_00002"]
+    (raw / "fox" / "train" / "visibility.txt").write_text("vis_0.txt\n")
+    with pytest.raises(ValueError, match=r"visibility.txt \(1\) must list one entry per image"):
+        list(oanet_raw_jobs(cfg))

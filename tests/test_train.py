@@ -12,6 +12,7 @@ from importlib import resources
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -25,7 +26,9 @@ from lmc_kornia.module import LMCLightningModule, step_decay
 from lmc_kornia.train import run
 
 CONF = Path(str(resources.files("lmc_kornia") / "conf"))
-EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+EVAL_EXPERIMENTS = {"robustness"}  # for python -m lmc_kornia.evaluate (see test_evaluate)
+EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml") if p.stem not in EVAL_EXPERIMENTS)
+WEIGHT_EXPERIMENTS = {"pose_v1", "pose_sift_v1", "dynamic_v1"}  # train on prepared caches
 TINY = [
     "model.channels=16",
     "model.clusters=8",
@@ -62,16 +65,51 @@ def test_every_experiment_is_there():
         "yfcc",
         "sun3d",
         "detrac",
+        "pose_v1",
+        "pose_sift_v1",
+        "dynamic_v1",
     }
     assert expected <= set(EXPERIMENTS)
 
 
+def _tiny_cache(path, source, n_pairs=3):
+    """A prepared cache of synthetic pairs (pixels, labels, features; K, R, t for "pairs")."""
+    from lmc_kornia.data.cache import open_cache, write_pair
+    from lmc_kornia.data.synthetic import SyntheticConfig, sample_pair
+
+    mode = "static" if source == "pairs" else "dynamic"
+    with open_cache(path, source) as f:
+        for i in range(n_pairs):
+            p = sample_pair(i, SyntheticConfig(mode=mode, n_range=(80, 120)))
+            n = len(p["labels"])
+            data = {
+                "pixels": p["pixels"],
+                "labels": p["labels"],
+                "image_feats": np.zeros((n, 134)),
+                "geom_feats": np.zeros((n, 2)),
+                "hw0": p["hw"],
+                "hw1": p["hw"],
+            }
+            if mode == "static":
+                data.update(K0=p["K0"], K1=p["K1"], R=p["R"], t=p["t"])
+            write_pair(f, f"p{i}", data)
+    return path
+
+
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
-    # the dataset experiments (yfcc, sun3d, detrac) train on synthetic pairs here: no datasets in CI
-    cfg = _compose(
-        [f"+experiment={experiment}", "data=synthetic", "+trainer.fast_dev_run=true", *TINY], tmp_path
-    )
+    # the dataset experiments (yfcc, sun3d, detrac) train on synthetic pairs here: no datasets in CI;
+    # the shipped weights' recipes train on tiny prepared caches of synthetic pairs
+    if experiment in WEIGHT_EXPERIMENTS:
+        cache = _tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
+        data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
+        data += ["data.batch_size=2"]
+        if experiment != "pose_sift_v1":
+            data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
+        tiny = [t for t in TINY if not t.startswith("data.")]
+    else:
+        data, tiny = ["data=synthetic"], TINY
+    cfg = _compose([f"+experiment={experiment}", *data, "+trainer.fast_dev_run=true", *tiny], tmp_path)
     assert cfg.task_name == experiment
     if experiment.startswith("ablation_ke"):
         assert cfg.model.k_e == int(experiment.removeprefix("ablation_ke"))
@@ -116,7 +154,25 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
     assert summary["model"] == saved["model"]
     ref = LMCRefiner.from_pretrained(tmp_path / "lmc_refiner.pt")
     assert ref.normalization == "intrinsics" and ref.net.conf["channels"] == 16
+    assert ref.threshold == 0.95 == saved["threshold"]
     assert (tmp_path / "csv").is_dir() and (tmp_path / "tensorboard").is_dir()
+
+
+def test_tune_threshold_picks_the_best_validation_f1():
+    from lmc_kornia.module import LMCLightningModule
+    from lmc_kornia.train import tune_threshold
+
+    module = LMCLightningModule(model={"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4})
+    # probabilities 0.97 on the inliers, 0.9 on half the outliers, 0.1 on the rest
+    probs = torch.tensor([[0.97, 0.97, 0.9, 0.1, 0.9, 0.1]])
+    batch = {
+        "xs": torch.zeros(1, 6, 4),
+        "mask": torch.ones(1, 6, dtype=torch.bool),
+        "labels": torch.tensor([[1.0, 1, -1, -1, -1, -1]]),
+    }
+    module.forward = lambda b: torch.logit(probs)  # type: ignore[method-assign]
+    best, f1 = tune_threshold(module, [batch], grid=(0.5, 0.95))
+    assert best == 0.95 and f1["0.95"] == 1.0 and f1["0.5"] == pytest.approx(2 * 0.5 / 1.5)
 
 
 class _Record(L.Callback):
@@ -239,3 +295,20 @@ def test_repository_conf_is_the_packaged_conf():
     root_conf = Path(__file__).resolve().parents[1] / "conf"
     assert (root_conf / "train.yaml").is_file()
     assert root_conf.resolve() == CONF.resolve()
+
+
+def test_init_from_copies_matching_tensors_and_widens_the_geometry_embedding(tmp_path):
+    from lmc_kornia.module import LMCLightningModule
+    from lmc_kornia.train import init_from
+
+    conf = {"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4}
+    src = LMCRefiner(**conf)
+    path = src.save_pretrained(tmp_path / "w.pt")
+    target = LMCLightningModule(model={**conf, "image_feats_dim": 134, "geom_feats_dim": 2})
+    n = init_from(target, str(path))
+    theirs, mine = src.net.state_dict(), target.net.state_dict()
+    assert n == len(theirs)  # every tensor of the source found a place
+    assert torch.equal(mine["predictor.weight"], theirs["predictor.weight"])
+    w, v = mine["geom_embed.weight"], theirs["geom_embed.weight"]
+    assert torch.equal(w[:, :6], v) and (w[:, 6:] == 0).all()
+    assert not any(k.startswith("image_embed") for k in theirs)  # the new embedding stays as built

@@ -8,24 +8,36 @@ Sources (``source=...``):
 - ``pairs``: a SuperGlue-style pairs file (``name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)``)
   and ``image_dir``; label +1 when the mean point-to-epipolar-line distance under the true
   pose is below ``label_threshold_px`` pixels, else −1.
+- ``warps``: real photographs (``images=[<glob>, ...]``) warped by known motions,
+  ``pairs_per_image`` pairs each (:mod:`lmc_kornia.data.warps`): ``warp_mode=static`` (a
+  homography, the pose setting, K stored) or ``dynamic`` (moving objects, labels {+1, −1, 0}).
+- ``oanet_raw``: the raw OANet releases (``root=raw_data/yfcc100m``, ``split``, ``sequences``):
+  images, ``calibration/*.h5`` (K, R, T) and visibility lists, the test pair lists
+  (:func:`oanet_raw_jobs`); written as a ``pairs`` cache (K, R, t), LMCNet-F features included.
+- ``davis``: DAVIS 2016 (``root`` with ``JPEGImages/480p/<seq>`` and ``Annotations/480p/<seq>``),
+  frames ``gap`` apart; labels from the foreground masks (:func:`davis_labels`).
 
 Features are OpenCV SIFT (``num_features`` 2000, ``contrast_threshold`` 1e-5, as the
-reference) matched by plain nearest neighbour (kornia ``DescriptorMatcher("nn")``, no ratio
-test, as the reference), with the LMCNet-F features of :mod:`lmc_kornia.features`. The cache
-(:mod:`lmc_kornia.data.cache`) is resumable: pairs already written are skipped, an
-interrupted run loses nothing and leaves no half-written pair. ``workers`` processes compute
-pairs in parallel; the main process writes them in order. Eigenpairs are not cached: the
-model computes them on the fly.
+reference; ``detector=kornia_sift`` for kornia's) matched by plain nearest neighbour (kornia
+``match_nn``, no ratio test, as the reference), with the LMCNet-F features of
+:mod:`lmc_kornia.features`. The cache (:mod:`lmc_kornia.data.cache`) is resumable: pairs
+already written are skipped, an interrupted run loses nothing and leaves no half-written pair.
+``workers`` processes compute pairs in parallel; the main process writes them in order.
+Eigenpairs are computed on the fly by the model unless ``cache_eigs={k_e: 128}`` (any
+:func:`lmc_kornia.graph.laplacian_eigs` arguments) stores them with each pair.
 
 Examples::
 
     python -m lmc_kornia.prepare source=detrac root=/data/DETRAC/Insight-MVT_Annotation_Train \\
         annotations=/data/DETRAC/DETRAC-Train-Annotations-XML output=/data/detrac_train.h5
     python -m lmc_kornia.prepare source=pairs pairs_file=pairs_with_gt.txt image_dir=. output=pairs.h5
+    python -m lmc_kornia.prepare source=warps 'images=[photos/*.jpg]' pairs_per_image=20 \
+        warp_mode=static output=warps_static.h5 workers=2
 """
 
 from __future__ import annotations
 
+import glob
 import logging
 import multiprocessing as mp
 from collections.abc import Iterator
@@ -36,17 +48,27 @@ import cv2
 import hydra
 import numpy as np
 import torch
-from kornia.feature import DescriptorMatcher
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
 from lmc_kornia.data.geometry import essential_from_pose
 from lmc_kornia.data.oanet import point_to_line_distance
-from lmc_kornia.features import features_for_matches, opencv_sift_attributes
+from lmc_kornia.data.warps import (
+    dynamic_labels,
+    dynamic_warp_pair,
+    intrinsics_for,
+    load_photo,
+    static_labels,
+    static_warp_pair,
+)
+from lmc_kornia.graph import laplacian_eigs
+from lmc_kornia.matching import DETECTORS, detect_and_match
 
 log = logging.getLogger(__name__)
+
+SOURCES = ("detrac", "pairs", "warps", "davis", "oanet_raw")
 
 
 def _read_gray(path: Path) -> np.ndarray:
@@ -60,17 +82,8 @@ def sift_nn(
     img0: np.ndarray, img1: np.ndarray, num_features: int, contrast_threshold: float
 ) -> dict[str, np.ndarray]:
     """OpenCV SIFT on both images and plain nearest-neighbour matches from image 0 to image 1."""
-    sift = cv2.SIFT_create(nfeatures=num_features, contrastThreshold=contrast_threshold)  # type: ignore[attr-defined]
-    kp0, d0 = sift.detectAndCompute(img0, None)
-    kp1, d1 = sift.detectAndCompute(img1, None)
-    if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
-        return {"pixels": np.zeros((0, 4)), "image_feats": np.zeros((0, 134)), "geom_feats": np.zeros((0, 2))}
-    _, idx = DescriptorMatcher("nn")(torch.from_numpy(d0), torch.from_numpy(d1))
-    a0, a1 = opencv_sift_attributes(kp0, d0), opencv_sift_attributes(kp1, d1)
-    i0, i1 = idx[:, 0], idx[:, 1]
-    img_f, geo_f = features_for_matches(a0, a1, i0, i1)
-    pixels = torch.cat([a0["xy"][i0], a1["xy"][i1]], 1)
-    return {"pixels": pixels.numpy(), "image_feats": img_f.numpy(), "geom_feats": geo_f.numpy()}
+    conf = {"detector": "opencv_sift", "num_features": num_features, "contrast_threshold": contrast_threshold}
+    return detect_and_match(img0, img1, conf)
 
 
 def detrac_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
@@ -139,16 +152,193 @@ def pairs_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
         }
 
 
+def _oanet_calibration(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``K`` (principal point relative to the image centre), ``R``, ``T`` of one calibration file."""
+    import h5py
+
+    if not path.is_file():
+        raise FileNotFoundError(f"calibration file not found: {path}")
+    with h5py.File(path, "r") as f:
+        for key in ("K", "R", "T"):
+            if key not in f:
+                raise KeyError(f"{path}: missing dataset {key!r} (expected K, R, T, imsize)")
+        k, r, t = (np.asarray(f[key], np.float64) for key in ("K", "R", "T"))
+        return k, r, t.reshape(3)
+
+
+def oanet_raw_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
+    """The raw OANet releases: ``root/<seq>/<split>/{images,calibration,visibility}.txt``.
+
+    Pairs: the test list ``root/pairs/<seq>-te-<n>-pairs.pkl`` (index pairs) for ``split=test``
+    when present, else every pair whose visibility (``visibility.txt`` lists one text file per
+    image: its row of the co-visibility matrix) exceeds ``vis_threshold``, at most
+    ``pairs_per_sequence`` per sequence (a seeded random subset). Relative pose from the
+    world-to-camera ``R``, ``T``: ``R_01 = R_1 R_0^T``, ``t_01 = T_1 − R_01 T_0``.
+    """
+    import pickle
+
+    root = Path(cfg.root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"raw OANet root not found: {root}")
+    seqs = cfg.sequences or sorted(p.name for p in root.iterdir() if (p / cfg.split / "images.txt").is_file())
+    if not seqs:
+        raise FileNotFoundError(f"{root}: no <seq>/{cfg.split}/images.txt")
+    for seq in seqs:
+        d = root / seq / cfg.split
+        lists = {}
+        for name in ("images", "calibration", "visibility"):
+            path = d / f"{name}.txt"
+            if not path.is_file():
+                raise FileNotFoundError(f"raw OANet sequence {seq}: missing {path}")
+            lists[name] = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+        n = len(lists["images"])
+        if len(lists["calibration"]) != n or len(lists["visibility"]) != n:
+            raise ValueError(
+                f"{d}: images.txt ({n}), calibration.txt ({len(lists['calibration'])}) and "
+                f"visibility.txt ({len(lists['visibility'])}) must list one entry per image"
+            )
+        test_list = sorted((root / "pairs").glob(f"{seq}-te-*-pairs.pkl")) if cfg.split == "test" else []
+        if test_list:
+            with open(test_list[0], "rb") as fh:
+                pairs = [(int(i), int(j)) for i, j in pickle.load(fh)]
+        else:
+            vis = np.stack([np.loadtxt(d / v, ndmin=1) for v in lists["visibility"]])
+            if vis.shape != (n, n):
+                raise ValueError(f"{d}: visibility rows form a {vis.shape} matrix, expected ({n}, {n})")
+            ii, jj = np.nonzero(np.triu(vis > cfg.vis_threshold, 1))
+            pairs = list(zip(ii.tolist(), jj.tolist(), strict=True))
+            if cfg.pairs_per_sequence and len(pairs) > cfg.pairs_per_sequence:
+                rng = np.random.default_rng(cfg.seed)
+                pick = rng.choice(len(pairs), cfg.pairs_per_sequence, replace=False)
+                pairs = [pairs[k] for k in sorted(pick)]
+        for i, j in pairs:
+            k0, r0, t0 = _oanet_calibration(d / lists["calibration"][i])
+            k1, r1, t1 = _oanet_calibration(d / lists["calibration"][j])
+            r01 = r1 @ r0.T
+            yield {
+                "name": f"{seq}_{i:05d}_{j:05d}",
+                "source": "oanet_raw",
+                "img0": str(d / lists["images"][i]),
+                "img1": str(d / lists["images"][j]),
+                "K0": k0,
+                "K1": k1,
+                "R": r01,
+                "t": t1 - r01 @ t0,
+            }
+
+
+def davis_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
+    """DAVIS 2016: frames ``gap`` apart of ``JPEGImages/<res>/<seq>/`` with the masks of
+    ``Annotations/<res>/<seq>/`` (``res`` 480p, or the first resolution folder found)."""
+    root = Path(cfg.root)
+    if not (root / "JPEGImages").is_dir() or not (root / "Annotations").is_dir():
+        raise FileNotFoundError(f"DAVIS root must hold JPEGImages/ and Annotations/: {root}")
+    res = (
+        "480p"
+        if (root / "JPEGImages" / "480p").is_dir()
+        else sorted(p.name for p in (root / "JPEGImages").iterdir())[0]
+    )
+    for seq_dir in sorted(p for p in (root / "JPEGImages" / res).iterdir() if p.is_dir()):
+        if cfg.sequences and seq_dir.name not in set(cfg.sequences):
+            continue
+        frames = sorted(seq_dir.glob("*.jpg"))
+        for f0, f1 in zip(frames, frames[cfg.gap :], strict=False):
+            m0 = root / "Annotations" / res / seq_dir.name / f"{f0.stem}.png"
+            m1 = root / "Annotations" / res / seq_dir.name / f"{f1.stem}.png"
+            for m in (m0, m1):
+                if not m.is_file():
+                    raise FileNotFoundError(f"DAVIS mask not found: {m}")
+            yield {
+                "name": f"{seq_dir.name}_{f0.stem}_{f1.stem}",
+                "source": "davis",
+                "img0": str(f0),
+                "img1": str(f1),
+                "mask0": str(m0),
+                "mask1": str(m1),
+            }
+
+
+def davis_labels(pixels: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> np.ndarray:
+    """Foreground labels as the paper's dynamic rule: both ends on the (moving) foreground +1,
+    foreground to background −1, background to background 0 (ignored)."""
+    if len(pixels) == 0:
+        return np.zeros(0)
+
+    def fg(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+        x = np.clip(np.round(p[:, 0]).astype(int), 0, m.shape[1] - 1)
+        y = np.clip(np.round(p[:, 1]).astype(int), 0, m.shape[0] - 1)
+        return m[y, x] > 127
+
+    a, b = fg(mask0, pixels[:, :2]), fg(mask1, pixels[:, 2:])
+    return np.where(a & b, 1.0, np.where(a | b, -1.0, 0.0))
+
+
+def warps_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
+    """``pairs_per_image`` jobs per photograph matched by ``images`` (glob patterns)."""
+    paths: list[str] = []
+    for pattern in cfg.images or []:
+        hits = sorted(glob.glob(str(pattern), recursive=True))
+        if not hits:
+            raise FileNotFoundError(f"images: pattern {pattern!r} matches no file")
+        paths += hits
+    if not paths:
+        raise ValueError("source=warps needs images=[<glob>, ...] (photographs to warp)")
+    if cfg.warp_mode not in ("static", "dynamic"):
+        raise ValueError(f"warp_mode must be 'static' or 'dynamic', got {cfg.warp_mode!r}")
+    for i, path in enumerate(paths):
+        for k in range(cfg.pairs_per_image):
+            seed = int(cfg.seed) * 1_000_003 + i * 1009 + k
+            other = paths[
+                (i + 1 + int(np.random.default_rng(seed).integers(max(len(paths) - 1, 1)))) % len(paths)
+            ]
+            stem = Path(path).parent.name + "_" + Path(path).stem
+            yield {
+                "name": f"{stem}_{k:03d}",
+                "source": "warps",
+                "img0": path,
+                "other": other,
+                "seed": seed,
+            }
+
+
+def _warp_pair(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    rng = np.random.default_rng(job["seed"])
+    img = load_photo(job["img0"])
+    if cfg["warp_mode"] == "static":
+        img0, img1, info = static_warp_pair(rng, img, cfg["warp_strength"])
+    else:
+        img0, img1, info = dynamic_warp_pair(rng, img, load_photo(job["other"]))
+    info["K"] = intrinsics_for(rng, img.shape[:2])
+    return img0, img1, info
+
+
 _SEQ_CACHE: dict[str, Any] = {}
 
 
 def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np.ndarray]]:
     """Features, matches and labels of one job (runs in a worker process)."""
-    img0, img1 = _read_gray(Path(job["img0"])), _read_gray(Path(job["img1"]))
-    out = sift_nn(img0, img1, cfg["num_features"], cfg["contrast_threshold"])
+    if job["source"] == "warps":
+        img0, img1, info = _warp_pair(job, cfg)
+    else:
+        img0, img1 = _read_gray(Path(job["img0"])), _read_gray(Path(job["img1"]))
+    if job["source"] == "oanet_raw":  # principal points relative to the image centre -> pixels
+        job = dict(job, K0=job["K0"].copy(), K1=job["K1"].copy())
+        for key, img in (("K0", img0), ("K1", img1)):
+            job[key][0, 2] += (img.shape[1] - 1) * 0.5
+            job[key][1, 2] += (img.shape[0] - 1) * 0.5
+    # ratio / mutual are kept: the ratio, mutual and adalam pruners of evaluate read them
+    out = detect_and_match(img0, img1, cfg)
     px = out["pixels"].astype(np.float64)
     data: dict[str, np.ndarray] = {**out, "hw0": np.array(img0.shape[:2]), "hw1": np.array(img1.shape[:2])}
-    if job["source"] == "detrac":
+    if job["source"] == "warps":
+        if cfg["warp_mode"] == "static":
+            data["labels"] = static_labels(px, info["H"], cfg["warp_threshold_px"])
+            data.update(K0=info["K"], K1=info["K"])
+        else:
+            data["labels"] = dynamic_labels(px, info, cfg["warp_threshold_px"])
+    elif job["source"] == "davis":
+        data["labels"] = davis_labels(px, _read_gray(Path(job["mask0"])), _read_gray(Path(job["mask1"])))
+    elif job["source"] == "detrac":
         seq = _SEQ_CACHE.get(job["xml"]) or _SEQ_CACHE.setdefault(job["xml"], read_detrac_xml(job["xml"]))
         data["labels"] = detrac_labels(seq, job["frame0"], job["frame1"], px)
     else:
@@ -157,7 +347,24 @@ def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np
         dist = point_to_line_distance(px, f) if len(px) else np.zeros(0)
         data["labels"] = np.where(dist < cfg["label_threshold_px"], 1.0, -1.0)
         data.update(K0=k0, K1=k1, R=r, t=t)
+    if cfg.get("cache_eigs"):
+        data.update(_eigenpairs(data, cfg["cache_eigs"]))
     return job["name"], data
+
+
+def _eigenpairs(data: dict[str, np.ndarray], eig: dict[str, Any]) -> dict[str, np.ndarray]:
+    """``eigvals`` (k_e,), ``eigvecs`` (n, k_e) of the pair's normalised coordinates (as read back)."""
+    from lmc_kornia.data.geometry import pixels_to_camera, pixels_to_unit
+
+    px = data["pixels"].astype(np.float64)
+    if "K0" in data:
+        xs = np.c_[pixels_to_camera(px[:, :2], data["K0"]), pixels_to_camera(px[:, 2:], data["K1"])]
+    else:
+        xs = np.c_[pixels_to_unit(px[:, :2], data["hw0"]), pixels_to_unit(px[:, 2:], data["hw1"])]
+    if len(xs) == 0:
+        return {"eigvals": np.zeros(0), "eigvecs": np.zeros((0, 0))}
+    vals, vecs = laplacian_eigs(torch.from_numpy(xs).float()[None], **eig)
+    return {"eigvals": vals[0].numpy(), "eigvecs": vecs[0].numpy()}
 
 
 def _compute_star(args: tuple[dict[str, Any], dict[str, Any]]) -> tuple[str, dict[str, np.ndarray]]:
@@ -166,19 +373,38 @@ def _compute_star(args: tuple[dict[str, Any], dict[str, Any]]) -> tuple[str, dic
 
 def prepare(cfg: DictConfig) -> dict[str, int]:
     """Run the preparation; returns ``{"written": ..., "skipped": ...}``."""
-    if cfg.source not in ("detrac", "pairs"):
-        raise ValueError(f"source must be 'detrac' or 'pairs', got {cfg.source!r}")
+    if cfg.source not in SOURCES:
+        raise ValueError(f"source must be one of {list(SOURCES)}, got {cfg.source!r}")
+    if cfg.detector not in DETECTORS:
+        raise ValueError(f"unknown detector {cfg.detector!r}; known: {list(DETECTORS)}")
     if not cfg.output:
         raise ValueError("output=<path of the HDF5 cache> is required")
-    jobs = list(detrac_jobs(cfg) if cfg.source == "detrac" else pairs_jobs(cfg))
+    jobs = list(
+        {
+            "detrac": detrac_jobs,
+            "pairs": pairs_jobs,
+            "warps": warps_jobs,
+            "davis": davis_jobs,
+            "oanet_raw": oanet_raw_jobs,
+        }[cfg.source](cfg)
+    )
     if cfg.max_pairs:
         jobs = jobs[: cfg.max_pairs]
     conf = {
+        "detector": cfg.detector,
+        "weights": cfg.weights,
         "num_features": cfg.num_features,
         "contrast_threshold": cfg.contrast_threshold,
+        "matcher": "nn",
         "label_threshold_px": cfg.label_threshold_px,
+        "warp_mode": cfg.warp_mode,
+        "warp_strength": cfg.warp_strength,
+        "warp_threshold_px": cfg.warp_threshold_px,
+        "cache_eigs": OmegaConf.to_container(cfg.cache_eigs) if cfg.cache_eigs else None,
     }
-    with open_cache(cfg.output, cfg.source) as f:
+    # raw OANet pairs carry K, R, t exactly like a pairs file: one cache kind, read by data=pairs
+    source = {"warps": f"warps_{cfg.warp_mode}", "oanet_raw": "pairs"}.get(cfg.source, cfg.source)
+    with open_cache(cfg.output, source) as f:
         done = set(f["pairs"])
         todo = [j for j in jobs if j["name"] not in done]
         skipped = len(jobs) - len(todo)

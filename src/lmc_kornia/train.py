@@ -5,7 +5,8 @@ them without a source checkout. The bare command runs the quick CPU profile on s
 data and leaves in its run directory (``hydra.run.dir=...`` to choose it):
 
 - ``checkpoints/last.ckpt`` (resume with ``ckpt_path=...``) and the best checkpoint;
-- ``lmc_refiner.pt``: the plain checkpoint :meth:`lmc_kornia.LMCRefiner.from_pretrained` loads;
+- ``lmc_refiner.pt``: the plain checkpoint :meth:`lmc_kornia.LMCRefiner.from_pretrained` loads
+  (with ``tune_threshold=true`` its inlier threshold is the one with the best validation F1);
 - ``summary.json``: metrics of the model (best checkpoint by validation F1) and of LMF side
   by side, on the validation pairs and on held-out test pairs (``"test"``);
 - ``csv/`` and ``tensorboard/`` logs.
@@ -55,6 +56,69 @@ def _side_by_side(metrics: dict[str, float], stage: str) -> dict[str, dict[str, 
     }
 
 
+def apply_gpu_profile(cfg: DictConfig, cuda: bool | None = None) -> bool:
+    """Scale batch size and steps by ``cfg.gpu_profile`` when a GPU will be used (in place).
+
+    The same command then trains the CPU profile on a laptop and a larger one on a GPU; the
+    profile used is recorded in ``summary.json`` and the checkpoint's meta.
+    """
+    cuda = torch.cuda.is_available() if cuda is None else cuda
+    prof = cfg.get("gpu_profile")
+    if not prof or not cuda or cfg.trainer.get("accelerator") == "cpu":
+        return False
+    cfg.data.batch_size = int(cfg.data.batch_size * prof.get("batch", 1))
+    steps = prof.get("steps", 1)
+    cfg.trainer.max_steps = int(cfg.trainer.max_steps * steps)
+    if isinstance(cfg.trainer.get("val_check_interval"), int):
+        cfg.trainer.val_check_interval = int(cfg.trainer.val_check_interval * steps)
+    return True
+
+
+def tune_threshold(
+    module: LMCLightningModule, loader: Any, grid: Any = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
+) -> tuple[float, dict[str, float]]:
+    """The inlier threshold on ``sigmoid(logit)`` with the best mean per-pair F1 on ``loader``
+    (the validation pairs: model selection, never the test pairs). Returns it and F1 per threshold."""
+    module.eval()
+    scores: dict[float, list[float]] = {float(t): [] for t in grid}
+    device = next(module.parameters()).device
+    with torch.no_grad():
+        for batch in loader:
+            batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+            probs = torch.sigmoid(module(batch).clamp(-10, 10))
+            for i in range(probs.shape[0]):
+                m = batch["mask"][i] & (batch["labels"][i] != 0)
+                pos = batch["labels"][i][m] > 0
+                for t in scores:
+                    kept = probs[i][m] > t
+                    tp = float((kept & pos).sum())
+                    p, r = tp / max(float(kept.sum()), 1.0), tp / max(float(pos.sum()), 1.0)
+                    scores[t].append(2 * p * r / (p + r) if p + r > 0 else 0.0)
+    mean = {str(t): float(sum(v) / max(len(v), 1)) for t, v in scores.items()}
+    best = max(scores, key=lambda t: mean[str(t)])
+    return best, mean
+
+
+def init_from(module: LMCLightningModule, source: str) -> int:
+    """Warm start: copy every tensor of a weight (name or path) whose name and shape match.
+
+    E.g. LMCNet-F from the coordinates-only model: everything but the feature embedding is
+    copied. Returns the number of tensors copied (logged, and recorded in the meta).
+    """
+    theirs = LMCRefiner.from_pretrained(source).net.state_dict()
+    mine = module.net.state_dict()
+    same = {k: v for k, v in theirs.items() if k in mine and mine[k].shape == v.shape}
+    for k, v in theirs.items():  # a layer with more input channels here (e.g. + geom_feats):
+        w = mine.get(k)  # its first channels from the weight, the new ones start at zero
+        widen = w is not None and k not in same and w.dim() == v.dim() >= 2 and w.shape[0] == v.shape[0]
+        if widen and w is not None and w.shape[2:] == v.shape[2:] and w.shape[1] > v.shape[1]:
+            same[k] = torch.cat([v, v.new_zeros(v.shape[0], w.shape[1] - v.shape[1], *v.shape[2:])], 1)
+    mine.update(same)
+    module.net.load_state_dict(mine)
+    log.info("initialised %d of %d tensors from %s", len(same), len(mine), source)
+    return len(same)
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Train, validate the best checkpoint, write ``lmc_refiner.pt`` and ``summary.json``.
 
@@ -62,6 +126,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         the summary dict.
     """
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    gpu_profile = apply_gpu_profile(cfg)
     L.seed_everything(cfg.seed, workers=True)
     datamodule = instantiate(cfg.data)
     normalization = getattr(datamodule, "normalization", "intrinsics")
@@ -73,6 +138,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         **cfg.loss,
         **cfg.optim,
     )
+    copied = init_from(module, cfg.init_from) if cfg.get("init_from") else 0
     callbacks = _instantiate_group(cfg.get("callbacks"))
     loggers = _instantiate_group(cfg.get("logger"))
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
@@ -99,7 +165,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         # the checkpoint was chosen on the validation pairs: report held-out pairs too
         val_trainer.test(final, datamodule=datamodule, verbose=False)
         test_metrics = dict(getattr(final, "last_test", {}))
-    refiner = LMCRefiner(threshold=cfg.threshold, normalization=normalization, **final.net.conf)
+    threshold, threshold_f1 = float(cfg.threshold), dict[str, float]()
+    if cfg.get("tune_threshold"):
+        threshold, threshold_f1 = tune_threshold(final, datamodule.val_dataloader())
+        log.info("inlier threshold tuned on the validation pairs: %.2f (F1 %s)", threshold, threshold_f1)
+    refiner = LMCRefiner(threshold=threshold, normalization=normalization, **final.net.conf)
     refiner.net.load_state_dict(final.net.state_dict())
     device = str(next(module.parameters()).device)
     meta = {
@@ -110,6 +180,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "host": platform.processor() or platform.machine(),
         "overrides": list(HydraConfig.get().overrides.task),
         "best_checkpoint": best,
+        "gpu_profile": bool(gpu_profile),
+        "threshold": threshold,
+        "init_from": cfg.get("init_from"),
+        "init_tensors": copied,
+        "threshold_val_f1": threshold_f1,
+        "batch_size": cfg.data.get("batch_size"),
+        "max_steps": cfg.trainer.get("max_steps"),
     }
     refiner.save_pretrained(out_dir / "lmc_refiner.pt", meta=meta)
     summary = {**meta, **_side_by_side(val_metrics, "val"), "etas": final.net.etas}

@@ -1,13 +1,19 @@
 """The HDF5 cache written by ``python -m lmc_kornia.prepare`` and read by ``data=detrac|pairs``.
 
 Layout (``SCHEMA_VERSION`` in the root attribute ``schema_version``; ``source`` is
-``"detrac"`` or ``"pairs"``): one group per pair under ``/pairs/<name>`` with
+``"detrac"``, ``"davis"``, ``"pairs"``, ``"warps_static"`` or ``"warps_dynamic"``): one group per pair
+under ``/pairs/<name>`` with
 
 - ``pixels`` (n, 4) float32: matched keypoints ``(x0, y0, x1, y1)`` in pixels;
 - ``labels`` (n,) float32 in {+1, −1, 0};
 - ``image_feats`` (n, 134), ``geom_feats`` (n, 2): LMCNet-F inputs (see :mod:`lmc_kornia.features`);
 - ``hw0``, ``hw1`` (2,) image sizes ``(H, W)``;
-- for ``pairs`` only: ``K0``, ``K1`` (3, 3), ``R`` (3, 3), ``t`` (3,).
+- for ``pairs``: ``K0``, ``K1`` (3, 3), ``R`` (3, 3), ``t`` (3,); for ``warps_static``: ``K0``, ``K1``;
+- ``ratio``, ``mutual`` (n,): each match's Lowe ratio and mutual-NN flag (caches since 0.1);
+- optionally (``prepare cache_eigs=...``) ``eigvals`` (k_e,), ``eigvecs`` (n, k_e).
+
+Coordinates are normalised by ``K^{-1}`` where K is stored, by the image size otherwise
+(``detrac``, ``davis``, ``warps_dynamic``).
 
 A pair is written under a temporary name and renamed when complete, so an interrupted run
 leaves no half-written pair; a later run skips the pairs already there.
@@ -15,12 +21,14 @@ leaves no half-written pair; a later run skips the pairs already there.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
-from torch.utils.data import Dataset
+from omegaconf import ListConfig
+from torch.utils.data import ConcatDataset, Dataset
 
 from lmc_kornia.data.base import SplitDataModule
 from lmc_kornia.data.geometry import essential_from_pose, pixels_to_camera, pixels_to_unit
@@ -29,6 +37,7 @@ from lmc_kornia.data.oanet import normalized_virtual_grid
 SCHEMA_VERSION = 1
 REQUIRED = {"pixels": 2, "labels": 1, "image_feats": 2, "geom_feats": 2, "hw0": 1, "hw1": 1}
 _TMP = ".partial"
+IMAGE_NORMALIZED = ("detrac", "warps_dynamic", "davis")
 
 
 def open_cache(path: str | Path, source: str) -> h5py.File:
@@ -80,13 +89,19 @@ class PreparedPairs(Dataset):
 
     Args:
         path: the cache; features: also return LMCNet-F ``image_feats``/``geom_feats``.
+        max_rows: if set, a pair with more rows is cut to a random subset of this many
+            (training only: smaller graphs, faster steps; cached eigenpairs are then dropped).
+        seed: of that subset.
 
     Raises:
         FileNotFoundError, ValueError, KeyError: naming the file (and the key).
     """
 
-    def __init__(self, path: str | Path, features: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, features: bool = False, max_rows: int | None = None, seed: int = 0
+    ) -> None:
         self.path = Path(path)
+        self.max_rows, self._rng = max_rows, np.random.default_rng(seed)
         if not self.path.is_file():
             raise FileNotFoundError(
                 f"prepared cache not found: {self.path} (run python -m lmc_kornia.prepare)"
@@ -126,13 +141,23 @@ class PreparedPairs(Dataset):
             self._file = h5py.File(self.path, "r")
         g = self._file["pairs"][self.names[i]]
         px = np.asarray(g["pixels"], dtype=np.float64)
-        item: dict[str, Any] = {"labels": np.asarray(g["labels"], dtype=np.float32), "pixels": px}
+        item: dict[str, Any] = {
+            "labels": np.asarray(g["labels"], dtype=np.float32),
+            "pixels": px,
+            "name": self.names[i],
+            "hw0": np.asarray(g["hw0"], dtype=np.float64),
+            "hw1": np.asarray(g["hw1"], dtype=np.float64),
+        }
         if "K0" in g:
             k0, k1 = np.asarray(g["K0"], dtype=np.float64), np.asarray(g["K1"], dtype=np.float64)
             x0, x1 = pixels_to_camera(px[:, :2], k0), pixels_to_camera(px[:, 2:], k1)
-            r, t = np.asarray(g["R"]), np.asarray(g["t"]).reshape(3)
-            virtual = normalized_virtual_grid(essential_from_pose(r, t))
-            item.update(R=r.astype(np.float32), t=t.astype(np.float32), virtual=virtual.astype(np.float32))
+            item.update(K0=k0, K1=k1)
+            if "R" in g:
+                r, t = np.asarray(g["R"]), np.asarray(g["t"]).reshape(3)
+                virtual = normalized_virtual_grid(essential_from_pose(r, t))
+                item.update(
+                    R=r.astype(np.float32), t=t.astype(np.float32), virtual=virtual.astype(np.float32)
+                )
         else:
             x0 = pixels_to_unit(px[:, :2], np.asarray(g["hw0"]))
             x1 = pixels_to_unit(px[:, 2:], np.asarray(g["hw1"]))
@@ -140,6 +165,18 @@ class PreparedPairs(Dataset):
         if self.features:
             item["image_feats"] = np.asarray(g["image_feats"], dtype=np.float32)
             item["geom_feats"] = np.asarray(g["geom_feats"], dtype=np.float32)
+        for key in ("ratio", "mutual"):  # per-match descriptor cues, when the cache has them
+            if key in g:
+                item[key] = np.asarray(g[key], dtype=np.float32)
+        n = len(px)
+        if self.max_rows is not None and n > self.max_rows:
+            keep = np.sort(self._rng.choice(n, self.max_rows, replace=False))
+            for key in ("labels", "pixels", "xs", "image_feats", "geom_feats", "ratio", "mutual"):
+                if key in item:
+                    item[key] = item[key][keep]
+        elif "eigvals" in g:
+            item["eigvals"] = np.asarray(g["eigvals"], dtype=np.float32)
+            item["eigvecs"] = np.asarray(g["eigvecs"], dtype=np.float32)
         return item
 
 
@@ -147,35 +184,72 @@ class PreparedDataModule(SplitDataModule):
     """``data=detrac|pairs``: train/val/test caches written by ``python -m lmc_kornia.prepare``.
 
     Args:
-        train, val, test: cache paths (``val`` defaults to ``test``; None entries are skipped).
+        train: a cache path or a list of them (concatenated); val, test: cache paths (``val``
+            defaults to ``test``; None entries are skipped).
         features: feed LMCNet-F features; batch_size, num_workers: DataLoader settings.
+        max_rows: cut training pairs to random subsets of at most this many rows.
+        synthetic: optional ``{"size": n, "seed": s, **SyntheticConfig fields}``: ``n`` synthetic
+            pairs (:mod:`lmc_kornia.data.synthetic`) mixed into the training set, e.g. static
+            pairs with a relative pose (for the geometric loss) next to homography warps.
+
+    Raises:
+        ValueError: when the caches do not share one coordinate normalisation.
     """
 
     def __init__(
         self,
-        train: str | None = None,
+        train: str | list[str] | None = None,
         val: str | None = None,
         test: str | None = None,
         features: bool = False,
         batch_size: int = 16,
         num_workers: int = 2,
+        max_rows: int | None = None,
+        synthetic: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(batch_size, num_workers)
+        self.max_rows = max_rows
         if train is None and val is None and test is None:
             raise ValueError("data=detrac|pairs needs data.train / data.val / data.test cache paths")
-        self.paths = {"train": train, "val": val or test, "test": test or val}
+        trains = [str(p) for p in train] if isinstance(train, list | tuple | ListConfig) else train
+        self.paths: dict[str, Any] = {"train": trains, "val": val or test, "test": test or val}
         self.features = features
-        first = Path(next(p for p in self.paths.values() if p))
-        if not first.is_file():
-            raise FileNotFoundError(f"prepared cache not found: {first} (run python -m lmc_kornia.prepare)")
-        with h5py.File(first, "r") as f:  # the source attribute only: the datasets validate the pairs
-            check_schema(f, first)
-            source = f.attrs.get("source")
-        #: coordinates: image-size normalisation for DETRAC caches, K^{-1} for pairs caches
-        self.normalization = "image" if source == "detrac" else "intrinsics"
+        self.synthetic = dict(synthetic) if synthetic else None
+        norms: dict[str, str] = {}
+        for p in [q for v in self.paths.values() if v for q in (v if isinstance(v, list) else [v])]:
+            path = Path(p)
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"prepared cache not found: {path} (run python -m lmc_kornia.prepare)"
+                )
+            with h5py.File(path, "r") as f:  # the source attribute only: the datasets validate the pairs
+                check_schema(f, path)
+                norms[str(path)] = "image" if f.attrs.get("source") in IMAGE_NORMALIZED else "intrinsics"
+        if len(set(norms.values())) > 1:
+            raise ValueError(f"caches mix coordinate normalisations: {norms}")
+        #: coordinates: image-size normalisation for DETRAC and dynamic-warp caches, K^{-1} otherwise
+        self.normalization = next(iter(norms.values()))
 
-    def dataset(self, split: str) -> PreparedPairs:
+    def dataset(self, split: str) -> Dataset:
         path = self.paths[split]
         if path is None:
             raise ValueError(f"no {split} cache given (data.{split}=...)")
-        return PreparedPairs(path, self.features)
+        if split != "train":
+            return PreparedPairs(path, self.features)
+        parts: list[Dataset] = [
+            PreparedPairs(p, self.features, self.max_rows)
+            for p in (path if isinstance(path, list) else [path])
+        ]
+        if self.synthetic:
+            from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticPairs
+
+            syn = dict(self.synthetic)
+            size, seed = int(syn.pop("size")), int(syn.pop("seed", 0))
+            gen = {k: tuple(v) if isinstance(v, list | tuple | ListConfig) else v for k, v in syn.items()}
+            cfg = replace(SyntheticConfig(), **gen)  # type: ignore[arg-type]
+            if (cfg.mode == "static") != (self.normalization == "intrinsics"):
+                raise ValueError(
+                    f"synthetic mode {cfg.mode!r} does not match the caches' {self.normalization!r}"
+                )
+            parts.append(SyntheticPairs(size, seed, cfg))
+        return parts[0] if len(parts) == 1 else ConcatDataset(parts)

@@ -64,10 +64,17 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
             if "virtual" in it:
                 virt[i] = torch.as_tensor(np.asarray(it["virtual"]), dtype=torch.float32)
         out["virtual"] = virt
+    if all("eigvals" in it for it in items) and len({len(it["eigvals"]) for it in items}) == 1:
+        ke = len(items[0]["eigvals"])  # eigenpairs cached with the pairs: padding rows stay zero
+        vecs = torch.zeros(b, n, ke, dtype=torch.float32)
+        for i, it in enumerate(items):
+            vecs[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it["eigvecs"]), dtype=torch.float32)
+        out["eigvals"] = torch.as_tensor(np.stack([it["eigvals"] for it in items]), dtype=torch.float32)
+        out["eigvecs"] = vecs
     for key in ("K0", "K1", "hw"):
         if all(key in it for it in items):
             out[key] = torch.as_tensor(np.stack([it[key] for it in items]), dtype=torch.float32)
     out.update(xs=xs, mask=mask, labels=labels, has_pose=has_pose)
-    if eig is not None:
+    if eig is not None and "eigvals" not in out:
         out["eigvals"], out["eigvecs"] = laplacian_eigs(xs, mask=mask, **eig)
     return out

@@ -1,0 +1,7 @@
+# A cache of python -m lmc_kornia.prepare (pairs, warps or detrac source)
+kind: datamodule
+name: prepared
+datamodule:
+  _target_: lmc_kornia.data.PreparedDataModule
+  test: null
+  num_workers: 0
