@@ -256,9 +256,52 @@ def test_estimators_and_presets():
         )
     )
     assert thr < 1.0 / f
+    # degenerate kept sets (few, identical or collinear points) are failed estimates, never a crash
+    sun = OmegaConf.create({**base, "method": "ransac", "preset": "sun3d"})
+    for pts in (np.zeros((10, 2)), np.tile([[0.1, 0.2]], (7, 1)), np.zeros((3, 2))):
+        assert estimate_pose(pts, pts + 0.01, rec, sun) is None
     with pytest.raises(ValueError, match="estimator.method must be one of"):
         estimate_pose(
             x[:, :2], x[:, 2:], rec, OmegaConf.create({**base, "method": "lo-ransac", "preset": "sun3d"})
         )
     with pytest.raises(ValueError, match="estimator.preset"):
         _threshold(rec, OmegaConf.create({**base, "method": "ransac", "preset": "kitti"}))
+
+
+def test_poselib_estimator_on_all_matches():
+    poselib = pytest.importorskip("poselib")  # optional: pip install lmc_kornia[poselib]
+    from omegaconf import OmegaConf
+
+    from lmc_kornia.data.synthetic import sample_pair
+    from lmc_kornia.evaluate import estimate_pose
+    from lmc_kornia.metrics import pose_error_deg
+
+    assert poselib is not None
+    pair = sample_pair(3)
+    x = pair["xs"].astype(np.float64)  # ~75 % outliers: the estimator must cope on its own
+    est = OmegaConf.create(
+        {"method": "poselib", "preset": "sun3d", "threshold": 5e-3, "confidence": None, "max_iters": 10000}
+    )
+    r, t, inl = estimate_pose(x[:, :2], x[:, 2:], {}, est)
+    gt_r, gt_t = torch.from_numpy(pair["R"]).double()[None], torch.from_numpy(pair["t"]).double()[None]
+    err = pose_error_deg(torch.from_numpy(r)[None], torch.from_numpy(t)[None], gt_r, gt_t)
+    assert float(err[0]) < 2.0 and (inl & (pair["labels"] > 0)).sum() > 0.9 * inl.sum()
+
+
+def test_lmcnet_f_checkpoint_gets_the_descriptor_features(tmp_path):
+    conf = {"channels": 16, "clusters": 8, "num_blocks": 1, "k_e": 8}
+    conf.update(image_feats_dim=134, geom_feats_dim=2)
+    ckpt = LMCRefiner(**conf).save_pretrained(tmp_path / "f.pt")
+    base = [
+        f"checkpoint={ckpt}",
+        "pruners=[lmcnet]",
+        "dataset.datamodule.val_size=2",
+        "dataset.datamodule.n_range=[100,150]",
+        "progress=false",
+        f"output_dir={tmp_path}",
+    ]
+    out = evaluate(_cfg([*base, "+dataset.datamodule.features=true"]))
+    assert 0.0 <= out["lmcnet"]["recall"] <= 1.0
+    # a set without descriptor features: a clear error, not a silent coordinates-only run
+    with pytest.raises(ValueError, match=r"needs 'image_feats'"):
+        evaluate(_cfg(base))

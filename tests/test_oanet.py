@@ -105,3 +105,31 @@ def test_errors_name_file_and_key(tmp_path):
         OANetDataModule(root=None)
     with pytest.raises(ValueError, match="label_rule"):
         OANetPairs(tmp_path / "bad.hdf5", label_rule="magic")
+
+
+def test_evaluate_reads_the_oanet_test_dump(dumps, tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from lmc_kornia.evaluate import evaluate
+
+    from .test_train import CONF
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(
+            "eval",
+            overrides=[
+                "dataset=oanet",
+                f"dataset.datamodule.root={dumps}",
+                "pruners=[none,oracle,lmf]",
+                "lmf.k_e=16",
+                f"output_dir={tmp_path / 'ev'}",
+                "progress=false",
+            ],
+        )
+    out = evaluate(cfg)
+    # the test dump's 4 pairs, with poses: AUC for every pruner, the labels' own P/R for the oracle
+    assert out["oracle"]["precision"] == 1.0 and out["oracle"]["recall"] == 1.0
+    assert all("auc@20" in out[p] for p in ("none", "oracle", "lmf"))
+    assert out["oracle"]["auc@20"] >= out["none"]["auc@20"]

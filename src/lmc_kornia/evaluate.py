@@ -339,13 +339,17 @@ def estimate_pose(
         inl = np.asarray(info.get("inliers", []), dtype=bool)
         if inl.sum() < 5:
             return None
-        return np.asarray(pose.R), np.asarray(pose.t).ravel(), inl
+        return np.array(pose.R, dtype=np.float64), np.array(pose.t, dtype=np.float64).ravel(), inl
     methods = {"ransac": cv2.RANSAC, "usac_magsac": cv2.USAC_MAGSAC}
     if est.method not in methods:
         raise ValueError(f"estimator.method must be one of {[*methods, 'poselib']}, got {est.method!r}")
-    e, inl = cv2.findEssentialMat(
-        x0, x1, np.eye(3), method=methods[est.method], prob=conf, threshold=thr, maxIters=est.max_iters
-    )
+    try:
+        e, inl = cv2.findEssentialMat(
+            x0, x1, np.eye(3), method=methods[est.method], prob=conf, threshold=thr, maxIters=est.max_iters
+        )
+    except cv2.error as err:  # OpenCV's 5-point solver asserts on degenerate samples
+        log.debug("findEssentialMat failed (%s): counted as a failed estimate", str(err).splitlines()[-1])
+        return None
     if e is None or inl is None:
         return None
     if e.shape != (3, 3):  # several solutions stacked: take the first, as the reference
@@ -522,7 +526,7 @@ class LMCNetPruner:
         if xs.shape[1] == 0:
             return np.zeros(0, bool)
         feats: dict[str, torch.Tensor] = {}
-        if self.refiner.net.conf.get("use_features"):
+        if self.refiner.net.conf.get("image_feats_dim"):
             feats = {
                 "image_feats": torch.from_numpy(_need(rec, "image_feats", "lmcnet (LMCNet-F)")).float()[None],
                 "geom_feats": torch.from_numpy(_need(rec, "geom_feats", "lmcnet (LMCNet-F)")).float()[None],

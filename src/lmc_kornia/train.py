@@ -74,8 +74,11 @@ def apply_gpu_profile(cfg: DictConfig, cuda: bool | None = None) -> bool:
     return True
 
 
+THRESHOLD_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
+
+
 def tune_threshold(
-    module: LMCLightningModule, loader: Any, grid: Any = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
+    module: LMCLightningModule, loader: Any, grid: Any = THRESHOLD_GRID
 ) -> tuple[float, dict[str, float]]:
     """The inlier threshold on ``sigmoid(logit)`` with the best mean per-pair F1 on ``loader``
     (the validation pairs: model selection, never the test pairs). Returns it and F1 per threshold."""

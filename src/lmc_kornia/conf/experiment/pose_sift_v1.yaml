@@ -18,8 +18,8 @@ data:
 loss:
   geom_loss_weight: 0.0
 trainer:
-  max_steps: 500
-  val_check_interval: 250
+  max_steps: 300
+  val_check_interval: 150
 gpu_profile: {batch: 4, steps: 2}
 tune_threshold: true
 # fine-tuned from the shipped coordinates-only model (all but the feature embedding)
