@@ -42,7 +42,11 @@ WEIGHTS = {
 }
 
 
-def _run(name: str, overrides: list[str], out: Path) -> dict[str, Any]:
+def _run(name: str, overrides: list[str], out: Path, reuse: bool = False) -> dict[str, Any]:
+    done = out / name / "results.json"
+    if reuse and done.is_file():  # a finished run of an earlier invocation
+        res = json.loads(done.read_text())["results"]
+        return {p: {k: v for k, v in r.items() if k != "per_pair"} for p, r in res.items()}
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("eval", overrides=[*overrides, f"output_dir={out / name}", "progress=false"])
@@ -62,6 +66,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs")
     ap.add_argument("--runs", default="outputs/eval_weights")
     ap.add_argument("--max-pairs", type=int, default=None)
+    ap.add_argument("--reuse", action="store_true", help="read finished runs in --runs, do not redo them")
     args = ap.parse_args()
     data, prep, runs = Path(args.data), Path(args.prepared), Path(args.runs)
     prep.mkdir(parents=True, exist_ok=True)
@@ -90,12 +95,13 @@ def main() -> None:
         sets[name] = (inp, base, ["dynamic-v1", "pose-v1", "pose-sift-v1"])
     table: dict[str, dict[str, dict[str, float]]] = {}
     for name, (inp, pruners, weights) in sets.items():
-        res = dict(_run(name, [*inp, *pruners, f"dataset.name={name}"], runs))
+        res = dict(_run(name, [*inp, *pruners, f"dataset.name={name}"], runs, args.reuse))
         for w in weights:
             r = _run(
                 f"{name}_{w}",
                 [*inp, "pruners=[lmcnet]", f"checkpoint={w}", f"dataset.name={name}", *limit],
                 runs,
+                args.reuse,
             )
             res[WEIGHTS[w]] = r["lmcnet"]
         table[name] = res

@@ -5,3 +5,4 @@ datamodule:
   _target_: lmc_kornia.data.PreparedDataModule
   test: null
   num_workers: 0
+  features: false         # true: LMCNet-F features for pose-sift-v1
