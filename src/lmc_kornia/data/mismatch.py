@@ -1,4 +1,6 @@
-"""Putative-match sets with per-match labels: the mismatch-removal benchmark format (``data=mismatch``).
+"""Putative-match sets with per-match labels: the mismatch-removal benchmark format.
+
+Read by ``python -m lmc_kornia.evaluate dataset=mismatch``.
 
 Folders like ``rs_mismatch_sift``: ``mats/<id>.mat`` (MATLAB v5) holding ``X`` (N, 2) and ``Y`` (N, 2)
 putative-match locations ``(x, y)`` in ``images/<id>_l.*`` and ``images/<id>_r.*``, and
@@ -131,14 +133,16 @@ class MismatchPairs(Dataset):
 
 
 class MismatchDataModule(L.LightningDataModule):
-    """``data=mismatch``: one benchmark folder as the validation/test set (``root``, ``variant``)."""
+    """``evaluate dataset=mismatch``: one benchmark folder as the test set (``root``, ``variant``)."""
 
     normalization = "image"
 
     def __init__(self, root: str, variant: str = "large", batch_size: int = 8, num_workers: int = 0) -> None:
         super().__init__()
         if root is None:
-            raise ValueError("data=mismatch needs data.root=<benchmark folder with mats/ and images/>")
+            raise ValueError(
+                "dataset=mismatch needs dataset.datamodule.root=<folder with mats/ + images/, or scenes>"
+            )
         self.root, self.variant, self.batch_size, self.num_workers = root, variant, batch_size, num_workers
 
     def val_dataloader(self) -> DataLoader:
