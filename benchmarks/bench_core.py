@@ -8,48 +8,59 @@ For each N, on the same machine in one run, median wall time of:
 (d) end to end: graph + eigenpairs + network;
 (e) LMF alone (k_e = 128, η = 10).
 
-Prints one JSON document with the times (ms) and the ratios ``d / (b + c)`` (goal <= 0.6 at
+The five are timed in turns, ``repeat`` rounds, so a slow phase of a shared machine hits all
+of them alike. Prints one JSON document with the times (ms) and the ratios ``d / (b + c)`` (goal <= 0.6 at
 N = 2000) and ``a / d`` (goal <= 0.25). Correspondences come from the synthetic generator.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
-import statistics
-import time
-import warnings
-from collections.abc import Callable
+import os
 
-import numpy as np
-import scipy.sparse as sp
-import torch
-from scipy.sparse.linalg import eigsh
+# scipy's OpenBLAS threads spin for a while after each call: with two cores, the spinning thread
+# left by (b) would steal a core from the torch timings that follow it. One BLAS thread also makes
+# (b) the reference's way as the issue states it ("about 65 ms per pair at N = 2000 on one core").
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting
-from lmc_kornia.data import SyntheticConfig, sample_pair
-from lmc_kornia.graph import graph_laplacian
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import torch  # noqa: E402
+from scipy.sparse.linalg import eigsh  # noqa: E402
+
+from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting  # noqa: E402
+from lmc_kornia.data import SyntheticConfig, sample_pair  # noqa: E402
+from lmc_kornia.graph import graph_laplacian  # noqa: E402
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
 
-def _time(fn: Callable[[], object], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
+def _time_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    """Median ms of each function, timed in turns (a, b, c, ..., a, b, c, ...).
+
+    Taking turns spreads this machine's slow and fast phases over all of them, so the ratios
+    of one run compare like with like.
+    """
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - t)
-    return 1000 * statistics.median(times)
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    return {k: 1000 * statistics.median(v) for k, v in times.items()}
 
 
 def _scipy_laplacian(xs: torch.Tensor) -> sp.csr_matrix:
-    lap = graph_laplacian(xs, dtype=torch.float64)
-    coo = lap.adj.to_sparse_coo().coalesce()
-    n = xs.shape[1]
-    adj = sp.csr_matrix((coo.values().numpy(), coo.indices().numpy()), shape=(n, n))
-    return (sp.diags(lap.diag[0].numpy()) - adj).tocsr()
+    return graph_laplacian(xs, dtype=torch.float64).to_scipy(0)
 
 
 def _bench_size(net: LMCNet, n: int, repeat: int, device: str) -> dict:
@@ -83,7 +94,7 @@ def _bench_size(net: LMCNet, n: int, repeat: int, device: str) -> dict:
         laplacian_motion_fitting(xs)
         sync()
 
-    t = {k: _time(f, repeat) for k, f in zip("abcde", (a, b, c, d, e), strict=True)}
+    t = _time_interleaved(dict(zip("abcde", (a, b, c, d, e), strict=True)), repeat)
     return {
         "N": n,
         "ms": {
@@ -107,6 +118,7 @@ def bench(sizes: list[int], repeat: int, device: str) -> dict:
         "benchmark": "core",
         "device": device if device == "cpu" else torch.cuda.get_device_name(),
         "torch_threads": torch.get_num_threads(),
+        "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "machine": platform.machine(),
         "torch": torch.__version__,
         "numpy": np.__version__,
@@ -119,7 +131,7 @@ def bench(sizes: list[int], repeat: int, device: str) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 4000, 8000])
-    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--repeat", type=int, default=15)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args()
     print(json.dumps(bench(args.sizes, args.repeat, args.device), indent=2))

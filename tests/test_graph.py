@@ -199,3 +199,72 @@ def test_unconverged_eigenpairs_warn():
     lap = graph_laplacian(xs)
     with pytest.warns(RuntimeWarning, match="not converged"):
         laplacian_eigenpairs(lap, 16, method="chebyshev", max_iter=1, degree=2, tol=1e-14)
+
+
+def test_mixed_batch_takes_dense_and_chebyshev_paths_like_items_alone():
+    # item 0 (700 rows) goes to the Chebyshev solver, item 1 (150 rows) to the dense eigh:
+    # the sub-batch selection must hand each solver exactly its own block of L
+    xs = torch.rand(3, 700, 4, dtype=torch.float64)
+    mask = torch.ones(3, 700, dtype=torch.bool)
+    mask[1, 150:] = False
+    mask[2, 520:] = False
+    lap = graph_laplacian(xs, mask=mask, dtype=torch.float64)
+    lam, u = laplacian_eigenpairs(lap, 24)
+    for i, n in enumerate([700, 150, 520]):
+        alone = graph_laplacian(xs[i : i + 1, :n], dtype=torch.float64)
+        lam_d, u_d = laplacian_eigenpairs(alone, 24, method="dense")
+        torch.testing.assert_close(lam[i], lam_d[0], atol=1e-8, rtol=0)
+        torch.testing.assert_close(_projector(u[i, :n]), _projector(u_d[0]), atol=1e-5, rtol=0)
+
+
+def test_laplacian_matrix_stores_its_diagonal_and_matches_scipy():
+    xs = torch.rand(2, 300, 4, dtype=torch.float64)
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[1, 200:] = False
+    lap = graph_laplacian(xs, mask=mask, dtype=torch.float64)
+    crow = lap.matrix.crow_indices()
+    cols = lap.matrix.col_indices()
+    rows = lap.rows()
+    # one stored diagonal entry per row (padding rows included), sorted columns within a row
+    assert int((rows == cols).sum()) == 600
+    assert bool((cols[1:] > cols[:-1])[(rows[1:] == rows[:-1])].all())
+    assert crow[-1] == cols.numel()
+    dense = lap.to_dense()
+    torch.testing.assert_close(torch.from_numpy(lap.to_scipy(1).toarray()), dense[1, :200, :200])
+    x = torch.randn(2, 300, 3, dtype=torch.float64)
+    torch.testing.assert_close(lap.matvec(x), dense @ x)
+
+
+def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monkeypatch):
+    import lmc_kornia.graph as graph
+
+    xs = torch.rand(1, 800, 4, dtype=torch.float64)
+    lap = graph_laplacian(xs, dtype=torch.float64)
+    dense = torch.linalg.eigh(lap.to_dense()[0])
+    est = graph.lanczos_upper_bound(lap)
+    assert 0.97 * dense.eigenvalues[-1] <= est <= lap.upper_bound() + 1e-12
+    # a too-low estimate lets the filter amplify the top of the spectrum: the solver must notice
+    # (Ritz values above it) and fall back to the Gershgorin bound, still converging
+    monkeypatch.setattr(graph, "lanczos_upper_bound", lambda lap, seed=0: 0.5 * est)
+    lam, u = laplacian_eigenpairs(lap, 16, method="chebyshev")
+    torch.testing.assert_close(lam[0], dense.eigenvalues[:16], atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u[0]), _projector(dense.eigenvectors[:, :16]), atol=1e-5, rtol=0)
+
+
+def test_rayleigh_ritz_whitening_and_qr_paths_agree():
+    import lmc_kornia.graph as graph
+
+    xs = torch.rand(1, 400, 4, dtype=torch.float64)
+    lap = graph_laplacian(xs, dtype=torch.float64)
+    base = torch.randn(1, 400, 12, dtype=torch.float64)
+    for scale in (1.0, 1e-7):  # the second block has cond(yᵀy) ~ 1e14: the QR path
+        y = base.clone()
+        y[..., -1] = y[..., 0] + scale * y[..., -1]
+        theta, x, lx = graph._rayleigh_ritz(lap, y)
+        torch.testing.assert_close(
+            x.transpose(1, 2) @ x, torch.eye(12, dtype=torch.float64)[None], atol=1e-7, rtol=0
+        )
+        torch.testing.assert_close(lx, lap.matvec(x), atol=1e-10, rtol=0)
+        q = torch.linalg.qr(y)[0]
+        expected = torch.linalg.eigvalsh(q.transpose(1, 2) @ lap.matvec(q))
+        torch.testing.assert_close(theta, expected, atol=1e-8, rtol=0)

@@ -214,3 +214,58 @@ def test_masked_batch_norm_equals_batch_norm_on_real_rows():
     assert (y.transpose(1, 2)[~mask] == 0).all()
     torch.testing.assert_close(ours.running_mean, ref.running_mean)
     torch.testing.assert_close(ours.running_var, ref.running_var)
+
+
+def _lc_reference(lc: LCLayer, x, idx, valid, training=False):
+    """Eq. 7 as the authors compute it: conv2d MLP on every difference, masked max."""
+    import torch.nn.functional as F
+
+    f = F.conv1d(x, lc.down.weight, lc.down.bias)
+    b, c, n = f.shape
+    k = idx.shape[-1]
+    nb = f.gather(2, idx.reshape(b, 1, n * k).expand(b, c, n * k)).reshape(b, c, n, k)
+    h = F.conv2d(f.unsqueeze(-1) - nb, lc.mlp_in.weight, lc.mlp_in.bias)
+    bn = lc.mlp_bn
+    stats = (None, None) if training else (bn.running_mean, bn.running_var)
+    h = F.batch_norm(h, *stats, bn.weight, bn.bias, training, 0.0, bn.eps)
+    h = F.conv2d(F.relu(h), lc.mlp_out.weight, lc.mlp_out.bias)
+    h = h.masked_fill(~valid[:, None], float("-inf")).amax(-1)
+    return F.conv1d(h, lc.up.weight, lc.up.bias)
+
+
+def test_lc_layer_folded_eval_path_equals_the_plain_mlp():
+    torch.manual_seed(0)
+    xs = torch.rand(2, 120, 4, dtype=torch.float64)
+    lap = graph_laplacian(xs)
+    lc = LCLayer(16, 8).double()
+    with torch.no_grad():  # non-trivial running statistics and affine parameters
+        lc.mlp_bn.running_mean.uniform_(-1, 1)
+        lc.mlp_bn.running_var.uniform_(0.5, 2)
+        lc.mlp_bn.weight.uniform_(-2, 2)
+        lc.mlp_bn.bias.uniform_(-1, 1)
+    lc.eval()
+    x = torch.randn(2, 16, 120, dtype=torch.float64)
+    idx, valid = lap.knn_idx, lap.knn_valid.clone()
+    valid[1, :, 5:] = False  # some empty slots: left out of the max
+    with torch.no_grad():
+        torch.testing.assert_close(
+            lc(x, idx, valid), _lc_reference(lc, x, idx, valid), atol=1e-10, rtol=1e-10
+        )
+        # training: batch statistics of the differences (all slots real here, as the reference)
+        lc.train()
+        full = lap.knn_valid
+        torch.testing.assert_close(
+            lc(x, idx, full), _lc_reference(lc, x, idx, full, training=True), atol=1e-10, rtol=1e-10
+        )
+
+
+def test_pointwise_conv_equals_conv1d():
+    from lmc_kornia.layers import Conv1x1
+
+    torch.manual_seed(0)
+    ours = Conv1x1(5, 7).double()
+    ref = torch.nn.Conv1d(5, 7, 1).double()
+    ref.load_state_dict(ours.state_dict())
+    for n in (1, 7, 2001):
+        x = torch.randn(3, 5, n, dtype=torch.float64)
+        torch.testing.assert_close(ours(x), ref(x), atol=1e-12, rtol=1e-12)

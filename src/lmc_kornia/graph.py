@@ -22,6 +22,10 @@ No library computes the smallest eigenpairs of many sparse Laplacians at once on
 CUDA, so this module implements a batched Chebyshev-filtered subspace iteration (Zhou,
 Saad, Tiago & Chelikowsky, J. Comput. Phys. 2006) on a block-diagonal sparse matrix: its
 cost is linear in N (sparse products with an ``N x p`` block), unlike a dense ``eigh``.
+What makes it fast: a 10-step Lanczos estimate of ``λ_max`` (Gershgorin overestimates it by
+~50 %, which would widen the damped interval), one fused sparse ``addmm`` per polynomial
+degree on a CSR matrix with int32 indices and its diagonal stored, the filter in float32,
+and a Rayleigh-Ritz step that whitens the block with its Gram matrix instead of a QR.
 Small graphs (a few hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then
 faster. ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as
 ``method="scipy"`` for comparison; see ``benchmarks/`` for the measurements.
@@ -44,6 +48,9 @@ EigMethod = Literal["auto", "chebyshev", "dense", "scipy"]
 
 _CDIST_CHUNK_ELEMS = 1 << 24
 _KDTREE_MIN_N = 256
+# one thread: torch's OpenMP workers spin-wait for a while after each op, and a second kd-tree
+# thread competing with them on a 2-core machine made the query slower, not faster
+_KDTREE_WORKERS = 1
 # the first filter damps [0.1 λ_max, λ_max]: the wanted end of a kNN-graph spectrum lies far below
 _FIRST_CUT = 0.1
 # extra block columns beyond k_e: a wider gap to the cut speeds convergence up
@@ -114,7 +121,7 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         kk = min(k, len(rows))
         if kk == 0:
             continue
-        d, j = cKDTree(xn[i, rows]).query(xn[i, rows], k=kk, workers=-1)
+        d, j = cKDTree(xn[i, rows]).query(xn[i, rows], k=kk, workers=_KDTREE_WORKERS)
         d, j = d.reshape(len(rows), kk), j.reshape(len(rows), kk)
         # an item without padding takes plain slices: scattered writes are slow
         r = slice(0, n) if len(rows) == n else torch.from_numpy(rows)
@@ -124,11 +131,17 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
     return idx, dist2.to(x.dtype), valid
 
 
-def _to_csr(coo: Tensor) -> Tensor:
-    """Coalesced COO to CSR, without torch's 'CSR support is in beta' warning on every call."""
+def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
+    """A square CSR matrix, without torch's 'CSR support is in beta' warning on every call.
+
+    Indices are stored as int32 when they fit: MKL and cuSPARSE take int32 indices, so int64
+    ones are converted on every sparse product (a third of the filter's time on CPU).
+    """
+    if values.numel() < 2**31 - 1 and size < 2**31 - 1:
+        crow, col = crow.to(torch.int32), col.to(torch.int32)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-        return coo.coalesce().to_sparse_csr()
+        return torch.sparse_csr_tensor(crow, col, values, (size, size), check_invariants=False)
 
 
 @dataclass
@@ -136,15 +149,15 @@ class GraphLaplacian:
     """A batch of sparse graph Laplacians ``L = diag(r) − Â`` (block-diagonal storage).
 
     Attributes:
-        adj: the normalised adjacency ``Â`` of all items as one sparse CSR matrix
-            :math:`(B N, B N)`, block-diagonal, float.
+        matrix: ``L`` of all items as one sparse CSR matrix :math:`(B N, B N)`, block-diagonal,
+            with its diagonal stored (one entry per row, zero on padding rows) and sorted columns.
         diag: :math:`(B, N)` diagonal ``r``: ``Â1`` for the reference form, 1 for ``I − Â``
             (0 on padding rows, which are therefore inert).
         mask: :math:`(B, N)` real rows.
         knn_idx, knn_valid: the kNN graph it was built from, :math:`(B, N, k)`.
     """
 
-    adj: Tensor
+    matrix: Tensor
     diag: Tensor
     mask: Tensor
     knn_idx: Tensor
@@ -154,35 +167,48 @@ class GraphLaplacian:
     def shape(self) -> tuple[int, int]:
         return (self.diag.shape[0], self.diag.shape[1])
 
+    def rows(self) -> Tensor:
+        """Row of every stored entry of :attr:`matrix` (its COO row indices), :math:`(nnz,)`."""
+        crow = self.matrix.crow_indices()
+        return torch.repeat_interleave(torch.arange(crow.numel() - 1, device=crow.device), crow.diff())
+
     def matvec(self, x: Tensor) -> Tensor:
         """``L x`` for a block :math:`(B, N, C)`; returns :math:`(B, N, C)`."""
         b, n = self.shape
-        c = x.shape[-1]
-        ax = torch.sparse.mm(self.adj, x.reshape(b * n, c)).reshape(b, n, c)
-        return self.diag.unsqueeze(-1) * x - ax
+        return (self.matrix @ x.reshape(b * n, x.shape[-1])).reshape(x.shape)
 
     def to(self, dtype: torch.dtype) -> GraphLaplacian:
         """The same operator in another floating dtype."""
         if dtype == self.diag.dtype:
             return self
         return GraphLaplacian(
-            self.adj.to(dtype), self.diag.to(dtype), self.mask, self.knn_idx, self.knn_valid
+            self.matrix.to(dtype), self.diag.to(dtype), self.mask, self.knn_idx, self.knn_valid
         )
 
     def to_dense(self) -> Tensor:
         """The dense Laplacians :math:`(B, N, N)`; for tests and small graphs only."""
         b, n = self.shape
-        a = self.adj.to_dense().reshape(b, n, b, n)
-        a = a[torch.arange(b), :, torch.arange(b), :]
-        return torch.diag_embed(self.diag) - a
+        a = self.matrix.to_dense().reshape(b, n, b, n)
+        return a[torch.arange(b), :, torch.arange(b), :]
+
+    def to_scipy(self, i: int = 0):  # noqa: ANN201 (scipy is imported lazily)
+        """Item ``i`` as a ``scipy.sparse.csr_matrix`` over its real rows only (float64)."""
+        import scipy.sparse as sp
+
+        b, n = self.shape
+        m = self.matrix.to(torch.float64).cpu()
+        full = sp.csr_matrix(
+            (m.values().numpy(), m.col_indices().numpy(), m.crow_indices().numpy()), shape=(b * n, b * n)
+        )
+        rows = i * n + np.flatnonzero(self.mask[i].cpu().numpy())
+        return full[rows][:, rows].tocsr()
 
     def upper_bound(self) -> Tensor:
         """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`."""
         b, n = self.shape
-        rows = self.adj.to_sparse_coo().coalesce()
         radius = torch.zeros(b * n, dtype=self.diag.dtype, device=self.diag.device)
-        radius.index_add_(0, rows.indices()[0], rows.values().abs())
-        return (self.diag.abs() + radius.reshape(b, n)).amax(dim=1)
+        radius.index_add_(0, self.rows(), self.matrix.values().abs())
+        return radius.reshape(b, n).amax(dim=1)
 
 
 def graph_laplacian(
@@ -222,55 +248,128 @@ def graph_laplacian(
     idx, dist2, valid = knn_graph(xs, knn, m)
     k = idx.shape[-1]
     dev = xs.device
+    bn = b * n
     w = torch.exp(-dist2.to(dtype) / sigma**2).clamp_min(min_weight)
     self_loop = idx == torch.arange(n, device=dev)[None, :, None]
     w = torch.where(valid & ~self_loop, w, torch.zeros((), dtype=dtype, device=dev))
-    offset = (torch.arange(b, device=dev) * n)[:, None, None]
-    rows = (torch.arange(n, device=dev)[None, :, None] + offset).expand(b, n, k).reshape(-1)
-    cols = (idx + offset).reshape(-1)
+    rows = torch.arange(bn, device=dev).repeat_interleave(k)
+    cols = (idx + (torch.arange(b, device=dev) * n)[:, None, None]).reshape(-1)
     vals = 0.5 * w.reshape(-1)
-    keep = vals > 0
-    rows, cols, vals = rows[keep], cols[keep], vals[keep]
-    ij = torch.stack([torch.cat([rows, cols]), torch.cat([cols, rows])])
-    a = torch.sparse_coo_tensor(
-        ij, torch.cat([vals, vals]), (b * n, b * n), check_invariants=False
-    ).coalesce()
-    ai, av = a.indices(), a.values()
-    deg = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av)
+    # A = (W + Wᵀ)/2 plus one (zero) diagonal entry per row, merged by their keys row·BN + col:
+    # sorted unique keys are CSR order, duplicates (mutual neighbours) are summed. The zero
+    # weights (self loops, and empty slots, which point at the node itself) land on the diagonal.
+    diag_ids = torch.arange(bn, device=dev)
+    keys = torch.cat([rows * bn + cols, cols * bn + rows, diag_ids * (bn + 1)])
+    ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    a = torch.zeros(ukeys.numel(), dtype=dtype, device=dev).index_add_(
+        0, inverse, torch.cat([vals, vals, torch.zeros(bn, dtype=dtype, device=dev)])
+    )
+    ur, uc = ukeys // bn, ukeys % bn
+    deg = torch.zeros(bn, dtype=dtype, device=dev).index_add_(0, ur, a)
     inv_sqrt = torch.where(deg > 0, deg.clamp_min(torch.finfo(dtype).tiny).rsqrt(), 0.0)
-    av = av * inv_sqrt[ai[0]] * inv_sqrt[ai[1]]
-    adj = _to_csr(torch.sparse_coo_tensor(ai, av, (b * n, b * n), check_invariants=False, is_coalesced=True))
+    a = a * inv_sqrt[ur] * inv_sqrt[uc]
     if laplacian == "reference":
-        diag = torch.zeros(b * n, dtype=dtype, device=dev).index_add_(0, ai[0], av).reshape(b, n)
+        diag = torch.zeros(bn, dtype=dtype, device=dev).index_add_(0, ur, a)
     else:
-        diag = m.to(dtype)
-    return GraphLaplacian(adj=adj, diag=diag, mask=m, knn_idx=idx, knn_valid=valid)
+        diag = m.reshape(-1).to(dtype)
+    values = torch.where(ur == uc, diag[ur], -a)
+    crow = torch.zeros(bn + 1, dtype=torch.long, device=dev)
+    crow[1:] = torch.cumsum(torch.bincount(ur, minlength=bn), 0)
+    matrix = _csr(crow, uc, values, bn)
+    return GraphLaplacian(matrix=matrix, diag=diag.reshape(b, n), mask=m, knn_idx=idx, knn_valid=valid)
 
 
-def _rayleigh_ritz(lap: GraphLaplacian, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Orthonormalise ``x`` :math:`(B, N, p)` and rotate it onto the Ritz vectors of ``L``."""
-    q, _ = torch.linalg.qr(x)
+# Rayleigh-Ritz whitens the block with the eigenpairs of its Gram matrix when that is
+# well conditioned: the Ritz vectors are then orthonormal to ~eps·cond(Gram) <= 2e-8
+_GRAM_MAX_COND = 1e8
+
+
+def _rayleigh_ritz(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
+
+    Returns ``(θ, X, LX)`` with ``X`` orthonormal. The projection ``Wᵀ yᵀ L y W`` uses the
+    whitening ``W = V Λ^{-1/2}`` of ``S = yᵀy = V Λ Vᵀ`` (two small ``p x p`` eigh, no
+    ``N x p`` factorisation); a block too ill-conditioned for it (``cond(S) > 1e8``) takes a
+    Householder QR first. A filtered block has ``cond(y)`` in the hundreds, so the QR is rare.
+    """
+    ly = lap.matvec(y)
+    yt = y.transpose(1, 2)
+    gram_vals, gram_vecs = torch.linalg.eigh(yt @ y)
+    if bool((gram_vals[:, :1] * _GRAM_MAX_COND > gram_vals[:, -1:]).all()):
+        white = gram_vecs * gram_vals.rsqrt().unsqueeze(1)
+        h = white.transpose(1, 2) @ (yt @ ly) @ white
+        theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
+        v = white @ w
+        return theta, y @ v, ly @ v
+    q = torch.linalg.qr(y)[0].contiguous()  # LAPACK's Q is column-major: one copy, faster products
     lq = lap.matvec(q)
     h = q.transpose(1, 2) @ lq
     theta, v = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
     return theta, q @ v, lq @ v
 
 
-def _chebyshev_filter(lap: GraphLaplacian, x: Tensor, degree: int, cut: Tensor, upper: Tensor) -> Tensor:
-    """Scaled Chebyshev filter ``p(L) x`` damping ``[cut, upper]``, amplifying ``[0, cut)``.
+def lanczos_upper_bound(lap: GraphLaplacian, steps: int = 10, seed: int = 0) -> Tensor:
+    """Upper estimate of the largest eigenvalue of every item, :math:`(B,)`.
 
-    ``cut``/``upper``: :math:`(B, 1, 1)`. The scaling keeps the block bounded (Zhou et al.
-    2006, Alg. 3.2) with the exact lower end 0 of a Laplacian's spectrum.
+    ``steps`` Lanczos steps from a random start; the estimate is the largest Ritz value plus its
+    residual norm (Zhou, Saad et al. 2006, Sec. 4), capped by the Gershgorin bound. It is
+    typically within a few percent of ``λ_max`` where Gershgorin overestimates by ~50 %, which
+    narrows the interval the Chebyshev filter must damp.
     """
+    b, n = lap.shape
+    dtype, dev = lap.diag.dtype, lap.diag.device
+    gersh = lap.upper_bound()
+    steps = max(1, min(steps, int(lap.mask.sum(1).min())))
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    v = (torch.rand(b, n, 1, generator=gen, dtype=dtype).to(dev) - 0.5) * lap.mask.unsqueeze(-1)
+    v = v / v.norm(dim=1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+    v_prev = torch.zeros_like(v)
+    beta = torch.zeros(b, 1, 1, dtype=dtype, device=dev)
+    alphas, betas = [], []
+    for _ in range(steps):
+        w = lap.matvec(v) - beta * v_prev
+        alpha = (w * v).sum(1, keepdim=True)
+        w = w - alpha * v
+        beta = w.norm(dim=1, keepdim=True)
+        alphas.append(alpha.reshape(b))
+        betas.append(beta.reshape(b))
+        v_prev, v = v, w / beta.clamp_min(torch.finfo(dtype).tiny)
+    off = torch.stack(betas[:-1], 1) if steps > 1 else torch.zeros(b, 0, dtype=dtype, device=dev)
+    t = torch.diag_embed(torch.stack(alphas, 1)) + torch.diag_embed(off, 1) + torch.diag_embed(off, -1)
+    theta, s = torch.linalg.eigh(t)
+    # the largest Ritz value plus its residual norm |β_k s_k|: a bound that holds unless the
+    # start vector missed the top eigenvector; _eigs_chebyshev checks for that and falls back
+    return torch.minimum(theta[:, -1] + betas[-1] * s[:, -1, -1].abs(), gersh)
+
+
+def _chebyshev_filter(
+    lap: GraphLaplacian, rows: Tensor, x: Tensor, degree: int, cut: Tensor, upper: Tensor
+) -> Tensor:
+    """Chebyshev filter ``T_m(M) x``, ``M = (L − cI)/e`` mapping ``[cut, upper]`` to ``[−1, 1]``.
+
+    ``x``: :math:`(B N, p)`; ``cut``/``upper``: :math:`(B,)`; ``rows``: row of every stored
+    entry of ``lap.matrix``. ``T_m`` stays within ±1 on the damped interval and grows like
+    ``cosh(m · acosh|t|)`` below it, so the wanted low end is amplified. ``M`` is formed once
+    (its diagonal is stored), then every degree is one fused sparse ``addmm``:
+    ``y_{j+1} = 2 M y_j − y_{j−1}``. The growth is bounded by the filter's degree and the
+    first cut (at most ~``1e8`` here), well inside float32, and the block is re-orthonormalised
+    after each filter.
+    """
+    _, n = lap.shape
+    mat = lap.matrix
     e = (upper - cut) / 2
     c = (upper + cut) / 2
-    sigma = e / (0.0 - c)
-    tau = 2.0 / sigma
-    y = (lap.matvec(x) - c * x) * (sigma / e)
-    for _ in range(2, degree + 1):
-        sigma_new = 1.0 / (tau - sigma)
-        y_new = (lap.matvec(y) - c * y) * (2.0 * sigma_new / e) - (sigma * sigma_new) * x
-        x, y, sigma = y, y_new, sigma_new
+    item = torch.div(rows, n, rounding_mode="floor")
+    col = mat.col_indices()
+    shifted = (mat.values() - torch.where(col == rows, c[item], 0.0)) / e[item]
+    m = _csr(mat.crow_indices(), col, shifted.to(x.dtype), mat.shape[0])
+    y_prev, y = x, m @ x
+    for j in range(2, degree + 1):
+        # from the third degree on, y_{j-1}'s buffer is ours: overwrite it (no copy, no allocation)
+        if j == 2:
+            y_prev, y = y, torch.addmm(y_prev, m, y, beta=-1.0, alpha=2.0)
+        else:
+            y_prev, y = y, y_prev.addmm_(m, y, beta=-1.0, alpha=2.0)
     return y
 
 
@@ -285,16 +384,24 @@ def _eigs_chebyshev(
 ) -> tuple[Tensor, Tensor]:
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
-    lap_f = lap.to(filter_dtype or lap.diag.dtype)
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
+    fd = filter_dtype or dtype
     p = min(int(lap.mask.sum(1).min()), k_e + max(8, int(_OVERSAMPLE * k_e)))
+    rows = lap.rows()
+    upper = lanczos_upper_bound(lap, seed=seed) * 1.01
+    gersh = lap.upper_bound() * 1.01
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    x = torch.randn(b, n, p, generator=gen, dtype=dtype).to(dev)
-    x = x * lap.mask.unsqueeze(-1)
-    upper = lap.upper_bound().clamp_min(1e-12).reshape(b, 1, 1) * 1.01
-    theta, x, lx = _rayleigh_ritz(lap, x)
+    x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
+    # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
+    cut = upper * _FIRST_CUT
     for it in range(max_iter + 1):
+        y = _chebyshev_filter(lap, rows, x.reshape(b * n, p), degree, cut, upper)
+        theta, x, lx = _rayleigh_ritz(lap, y.reshape(b, n, p).to(dtype))
+        if bool((theta[:, -1] > upper).any()):
+            # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
+            # eigenvector): fall back to the safe Gershgorin bound
+            upper = torch.where(theta[:, -1] > upper, gersh, upper)
         res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
         if bool((res <= tol * upper.reshape(b, 1)).all()):
             break
@@ -307,29 +414,21 @@ def _eigs_chebyshev(
                 stacklevel=3,
             )
             break
-        cut = theta[:, -1].reshape(b, 1, 1).clamp_max(upper * 0.99)
-        if it == 0:
-            cut = torch.minimum(cut, upper * _FIRST_CUT)
-        fd = lap_f.diag.dtype
-        x = _chebyshev_filter(lap_f, x.to(fd), degree, cut.to(fd), upper.to(fd)).to(dtype)
-        theta, x, lx = _rayleigh_ritz(lap, x)
+        cut = torch.minimum(theta[:, -1], upper * 0.99)
+        x = x.to(fd)
     return theta[:, :k_e], x[..., :k_e]
 
 
 def _eigs_scipy(lap: GraphLaplacian, k: int) -> tuple[Tensor, Tensor]:
-    import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
 
     b, n = lap.shape
-    coo = lap.adj.to_sparse_coo().coalesce().cpu()
-    big = sp.csr_matrix((coo.values().double().numpy(), coo.indices().numpy()), shape=(b * n, b * n))
-    diag = lap.diag.double().cpu().numpy()
     mask = lap.mask.cpu().numpy()
     vals = np.zeros((b, k))
     vecs = np.zeros((b, n, k))
     for i in range(b):
         rows = np.flatnonzero(mask[i])  # padding rows are isolated nodes: leave them out
-        lap_i = (sp.diags(diag[i]) - big[i * n : (i + 1) * n, i * n : (i + 1) * n]).tocsr()[rows][:, rows]
+        lap_i = lap.to_scipy(i)
         kk = min(k, len(rows))
         if kk >= len(rows) - 1:
             w, v = np.linalg.eigh(lap_i.toarray())
@@ -417,17 +516,18 @@ def _select(lap: GraphLaplacian, sel: Tensor) -> GraphLaplacian:
     b, n = lap.shape
     if sel.numel() == b:
         return lap
-    coo = lap.adj.to_sparse_coo().coalesce()
-    ij, v = coo.indices(), coo.values()
-    item = ij[0] // n
-    new_pos = torch.full((b,), -1, dtype=torch.long, device=sel.device)
-    new_pos[sel] = torch.arange(sel.numel(), device=sel.device)
-    keep = new_pos[item] >= 0
-    shift = (new_pos[item[keep]] - item[keep]) * n
-    ij = ij[:, keep] + shift[None]
-    nb = sel.numel()
-    adj = _to_csr(torch.sparse_coo_tensor(ij, v[keep], (nb * n, nb * n), check_invariants=False))
-    return GraphLaplacian(adj, lap.diag[sel], lap.mask[sel], lap.knn_idx[sel], lap.knn_valid[sel])
+    crow = lap.matrix.crow_indices()
+    starts, ends = crow[sel * n], crow[(sel + 1) * n]
+    counts = ends - starts
+    # entries of the selected blocks, in order, shifted to their new block positions
+    pos = torch.repeat_interleave(starts - torch.cumsum(counts, 0) + counts, counts)
+    pos = pos + torch.arange(int(counts.sum()), device=crow.device)
+    shift = torch.repeat_interleave((torch.arange(sel.numel(), device=sel.device) - sel) * n, counts)
+    block_rows = crow.reshape(-1)[: b * n].reshape(b, n)[sel] - starts[:, None]
+    offsets = torch.cumsum(counts, 0) - counts
+    new_crow = torch.cat([(block_rows + offsets[:, None]).reshape(-1), counts.sum().reshape(1)])
+    matrix = _csr(new_crow, lap.matrix.col_indices()[pos] + shift, lap.matrix.values()[pos], sel.numel() * n)
+    return GraphLaplacian(matrix, lap.diag[sel], lap.mask[sel], lap.knn_idx[sel], lap.knn_valid[sel])
 
 
 def laplacian_eigs(

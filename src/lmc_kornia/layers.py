@@ -26,6 +26,39 @@ def _zero_pad(x: Tensor, mask: Tensor | None) -> Tensor:
     return x if mask is None else x * mask[:, None, :].to(x.dtype)
 
 
+def _add_residual(y: Tensor, x: Tensor) -> Tensor:
+    """``y + x`` written into ``y``, a fresh output of a GEMM/mul whose backward does not need it.
+
+    Saves one (B, d, N) allocation per residual: on CPU most of a forward's system time is the
+    page faults of freshly allocated buffers, so fewer temporaries is measurably faster.
+    """
+    return y.add_(x)
+
+
+def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """A 1x1 convolution as one batched GEMM: :math:`(B, C_{in}, L) → (B, C_{out}, L)`.
+
+    ``weight`` is a ``Conv1d``/``Conv2d`` kernel of size 1 (``(C_out, C_in, 1[, 1])``). The same
+    numbers as ``nn.Conv1d`` up to rounding, but through BLAS: on CPU oneDNN's 1x1 convolution
+    runs 3-5x slower than this GEMM for some lengths L (e.g. 2001 or 4000 at 128 channels) and
+    1.4x faster for others, which made the network's time swing with N; the GEMM is steady.
+    """
+    w = weight.reshape(weight.shape[0], -1)
+    if bias is None:
+        return torch.matmul(w, x)
+    return torch.baddbmm(bias.reshape(1, -1, 1), w.expand(x.shape[0], -1, -1), x)
+
+
+class Conv1x1(nn.Conv1d):
+    """``nn.Conv1d(c_in, c_out, 1)`` (same parameters and state dict) run by :func:`pointwise`."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__(c_in, c_out, 1)
+
+    def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
+        return pointwise(x, self.weight, self.bias)
+
+
 def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
     """Instance norm over the correspondences of each item (no affine).
 
@@ -82,7 +115,7 @@ class NormActConv(nn.Module):
         super().__init__()
         self.in_eps = in_eps
         self.bn = MaskedBatchNorm(c_in)
-        self.conv = nn.Conv1d(c_in, c_out, 1)
+        self.conv = Conv1x1(c_in, c_out)
 
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
         bn = self.bn
@@ -117,15 +150,7 @@ class ContextNorm(nn.Module):
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         y = self.unit2(self.unit1(x, mask), mask)
-        return _zero_pad(x + y if self.residual else y, mask)
-
-
-def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
-    """Features of the k neighbours: :math:`(B, C, N)`, idx :math:`(B, N, k)` → :math:`(B, C, N, k)`."""
-    b, c, n = x.shape
-    k = idx.shape[-1]
-    flat = idx.reshape(b, 1, n * k).expand(b, c, n * k)
-    return x.gather(2, flat).reshape(b, c, n, k)
+        return _zero_pad(_add_residual(y, x) if self.residual else y, mask)
 
 
 class LCLayer(nn.Module):
@@ -134,28 +159,55 @@ class LCLayer(nn.Module):
     ``Conv(d→8)`` bottleneck, ``Conv(8→8) → BN → ReLU → Conv(8→8)`` on every difference,
     max over the neighbours (the node itself included), ``Conv(8→d)``.
 
-    Shape: :math:`(B, d, N)` with neighbours :math:`(B, N, k)` → :math:`(B, d, N)`.
+    Computed without forming the ``(B, 8, N, k)`` differences of the bottleneck features: the
+    bottleneck and the first 8→8 conv are linear, so ``W_in(f_i − f_j) = g_i − g_j`` with
+    ``g = W_in W_down x`` (the biases cancel in the difference), and in eval mode the batch
+    norm's affine map is folded into that product too. Only ``g`` (8 channels) is gathered.
+
+    Shape: :math:`(B, d, N)` with neighbours :math:`(B, N, k)` → :math:`(B, d, N)`. Slots with
+    ``knn_valid`` false are left out of the max and of the batch-norm statistics.
     """
 
     def __init__(self, channels: int = 128, bottleneck: int = 8) -> None:
         super().__init__()
-        self.down = nn.Conv1d(channels, bottleneck, 1)
+        self.down = Conv1x1(channels, bottleneck)
         self.mlp_in = nn.Conv2d(bottleneck, bottleneck, 1)
         self.mlp_bn = MaskedBatchNorm(bottleneck)
         self.mlp_out = nn.Conv2d(bottleneck, bottleneck, 1)
-        self.up = nn.Conv1d(bottleneck, channels, 1)
+        self.up = Conv1x1(bottleneck, channels)
 
     def forward(self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor, mask: Tensor | None = None) -> Tensor:
-        f = self.down(x)
-        diff = f.unsqueeze(-1) - gather_neighbours(f, knn_idx)
-        h = self.mlp_in(diff)
-        b, c, n, k = h.shape
-        hb = h.permute(0, 1, 3, 2).reshape(b, c, k * n)
-        mk = knn_valid.permute(0, 2, 1).reshape(b, k * n)
-        h = self.mlp_bn(hb, mk).reshape(b, c, k, n).permute(0, 1, 3, 2)
-        h = self.mlp_out(F.relu(h))
-        h = h.masked_fill(~knn_valid[:, None], float("-inf")).amax(-1)
-        h = torch.where(torch.isfinite(h), h, torch.zeros((), dtype=h.dtype, device=h.device))
+        w_in = self.mlp_in.weight.flatten(1)
+        b_in = self.mlp_in.bias
+        bn = self.mlp_bn
+        fold = not bn.training and bn.running_mean is not None and bn.running_var is not None
+        if fold:
+            # eval: BN(h) = scale h + shift, so scale W_in and absorb both biases
+            assert bn.running_mean is not None and bn.running_var is not None
+            scale = torch.rsqrt(bn.running_var + bn.eps)
+            if bn.weight is not None:
+                scale = bn.weight * scale
+            shift = -bn.running_mean * scale + (0.0 if bn.bias is None else bn.bias)
+            w_in = scale[:, None] * w_in
+            b_in = shift if b_in is None else scale * b_in + shift
+        g = pointwise(x, w_in @ self.down.weight.flatten(1))
+        b, c, n = g.shape
+        k = knn_idx.shape[-1]
+        # (B, c, k, N) layout: the max over neighbours reduces a middle axis of contiguous rows
+        nb = g.gather(2, knn_idx.transpose(1, 2).reshape(b, 1, k * n).expand(b, c, k * n))
+        h = g.repeat(1, 1, k) - nb
+        if b_in is not None:
+            h = h + b_in[None, :, None]
+        valid = knn_valid.transpose(1, 2).reshape(b, k * n)
+        if not fold:
+            h = bn(h, valid)
+        h = pointwise(F.relu(h), self.mlp_out.weight, self.mlp_out.bias).reshape(b, c, k, n)
+        if not bool(valid.all()):
+            h = h.masked_fill(~valid.reshape(b, 1, k, n), float("-inf"))
+            h = h.amax(2)
+            h = torch.where(torch.isfinite(h), h, torch.zeros((), dtype=h.dtype, device=h.device))
+        else:
+            h = h.amax(2)
         return _zero_pad(self.up(h), mask)
 
 
@@ -184,6 +236,12 @@ class Smoother:
         coef = x @ self.eigvecs
         return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
 
+    def residual(self, x: Tensor, eta: Tensor) -> Tensor:
+        """``R(η) x − x`` for features :math:`(B, C, N)` (the input of a CR-Layer's filter)."""
+        if self.laplacian is not None:
+            return self(x, eta) - x  # the solve saves its output for backward: no in-place here
+        return self(x, eta).sub_(x)
+
 
 class CRLayer(nn.Module):
     """Coherence Residual layer (Eq. 6): a filter of ``R(η) f − f`` with learnable η.
@@ -201,7 +259,7 @@ class CRLayer(nn.Module):
     def forward(self, x: Tensor, smoother: Smoother, mask: Tensor | None = None) -> Tensor:
         # η < 0 would make (I + ηL) indefinite; the reference never clamps, training keeps it > 0
         eta = self.eta.to(x.dtype).reshape(())
-        return self.filter(smoother(x, eta) - x, mask)
+        return self.filter(smoother.residual(x, eta), mask)
 
 
 class OrderAwareFilter(nn.Module):
@@ -219,8 +277,8 @@ class OrderAwareFilter(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         u = self.unit1(x, None).transpose(1, 2)
-        u = u + self.spatial(u, None)
-        return x + self.unit3(u.transpose(1, 2), None)
+        u = _add_residual(self.spatial(u, None), u)
+        return _add_residual(self.unit3(u.transpose(1, 2), None), x)
 
 
 class ClusterLayer(nn.Module):
@@ -292,10 +350,10 @@ class LMCBlock(nn.Module):
         smoother: Smoother | None,
         mask: Tensor | None = None,
     ) -> Tensor:
-        f = f + self._lc(self.lc0, f, knn, mask)
+        f = _add_residual(self._lc(self.lc0, f, knn, mask), f)
         f = self.cn0(f, mask)
-        f = f + self._cr(self.cr0, f, smoother, mask)
-        f = f + self.cluster(f, mask)
-        f = f + self._lc(self.lc1, f, knn, mask)
+        f = _add_residual(self._cr(self.cr0, f, smoother, mask), f)
+        f = _add_residual(self.cluster(f, mask), f)
+        f = _add_residual(self._lc(self.lc1, f, knn, mask), f)
         f = self.cn1(f, mask)
-        return f + self._cr(self.cr1, f, smoother, mask)
+        return _add_residual(self._cr(self.cr1, f, smoother, mask), f)

@@ -34,8 +34,8 @@ from lmc_kornia.checks import (
     check_points,
     masked_fill_rows,
 )
-from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs
-from lmc_kornia.layers import ContextNorm, LMCBlock, MaskedBatchNorm, Smoother
+from lmc_kornia.graph import graph_laplacian, knn_graph, laplacian_eigenpairs
+from lmc_kornia.layers import ContextNorm, Conv1x1, LMCBlock, MaskedBatchNorm, Smoother
 
 _OFFICIAL_KEY_MAP: list[tuple[str, str]] = [
     (r"^(geom|image)_feats_embed\.0\.", r"\1_embed."),
@@ -135,17 +135,17 @@ class LMCNet(nn.Module):
         if c["spectral"] not in ("eig", "solve"):
             raise ValueError(f"spectral must be 'eig' or 'solve', got {c['spectral']!r}")
         d = c["channels"]
-        self.geom_embed = nn.Conv1d(6 + c["geom_feats_dim"], d, 1)
+        self.geom_embed = Conv1x1(6 + c["geom_feats_dim"], d)
         self.geom_cn = ContextNorm(d)
         if c["image_feats_dim"]:
-            self.image_embed = nn.Conv1d(c["image_feats_dim"], d, 1)
+            self.image_embed = Conv1x1(c["image_feats_dim"], d)
             self.image_cn = ContextNorm(d)
         self.blocks = nn.ModuleList(
             LMCBlock(d, c["clusters"], c["use_lc"], c["use_cr"], c["eta_init"])
             for _ in range(c["num_blocks"])
         )
         self.predictor_bn = MaskedBatchNorm(d)
-        self.predictor = nn.Conv1d(d, 1, 1)
+        self.predictor = Conv1x1(d, 1)
 
     @property
     def etas(self) -> dict[str, float]:
@@ -210,12 +210,18 @@ class LMCNet(nn.Module):
         check_features(geom_feats, xs, "geom_feats", c["geom_feats_dim"] or None)
         xs = masked_fill_rows(xs, m)
         knn_mask = None if bool(m.all()) else m
+        given = c["spectral"] == "eig" and eigvals is not None and eigvecs is not None
         with torch.no_grad():
-            # float64 for both: eigenpairs need it, and CG on I + ηL (condition <= 1 + 2η·max deg)
-            # then reaches its 1e-8 tolerance in a few dozen steps instead of stalling in float32
-            lap = graph_laplacian(
-                xs, c["knn"], c["sigma"], c["min_weight"], m, c["laplacian"], dtype=torch.float64
-            )
+            if given:
+                # precomputed eigenpairs: the LC-Layers need only the neighbours, not L
+                knn_idx, _, knn_valid = knn_graph(xs, c["knn"], m)
+            else:
+                # float64 for both: eigenpairs need it, and CG on I + ηL (condition <= 1 + 2η·max
+                # deg) then reaches its 1e-8 tolerance in a few dozen steps instead of stalling
+                lap = graph_laplacian(
+                    xs, c["knn"], c["sigma"], c["min_weight"], m, c["laplacian"], dtype=torch.float64
+                )
+                knn_idx, knn_valid = lap.knn_idx, lap.knn_valid
         if c["spectral"] == "solve":
             smoother = Smoother(laplacian=lap)
         else:
@@ -230,8 +236,8 @@ class LMCNet(nn.Module):
             eigvecs = masked_fill_rows(eigvecs.to(xs.dtype), m)
             smoother = Smoother(eigvals.to(xs.dtype), eigvecs)
         # the LC-Layers use k neighbours with the node itself, the graph k + 1
-        k_lc = min(c["knn"], lap.knn_idx.shape[-1])
-        knn = (lap.knn_idx[..., :k_lc], lap.knn_valid[..., :k_lc])
+        k_lc = min(c["knn"], knn_idx.shape[-1])
+        knn = (knn_idx[..., :k_lc], knn_valid[..., :k_lc])
         x = xs.transpose(1, 2)
         motion = x[:, 2:] - x[:, :2]
         eta0 = torch.tensor(float(c["eta0"]), dtype=xs.dtype, device=xs.device)
