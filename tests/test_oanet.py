@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 from lmc_kornia.data import OANetDataModule, OANetPairs, SyntheticConfig, sample_pair
-from lmc_kornia.data.geometry import essential_from_pose
-from lmc_kornia.data.oanet import point_to_line_distance
+from lmc_kornia.data.geometry import essential_from_pose, point_to_line_distance
 from lmc_kornia.losses import symmetric_epipolar_distance
 
-from .test_train import TINY, _compose
+from .test_train import _compose, run_steps
 
 
 def write_dump(
@@ -69,20 +68,7 @@ def test_reader_labels_and_virtual_matches(dumps):
 
 
 def test_trains_a_few_steps_through_data_yfcc(dumps, tmp_path):
-    from lmc_kornia.train import run
-
-    cfg = _compose(
-        [
-            "data=yfcc",
-            f"data.root={dumps}",
-            "data.num_workers=0",
-            *[o for o in TINY if not o.startswith(("data.n_range", "data.val_size"))],
-            "trainer.max_steps=3",
-            "trainer.val_check_interval=3",
-        ],
-        tmp_path / "run",
-    )
-    summary = run(cfg)
+    summary = run_steps(["data=yfcc", f"data.root={dumps}", "data.num_workers=0"], tmp_path / "run", 3)
     assert summary["global_step"] == 3 and "f1" in summary["model"]
 
 

@@ -20,7 +20,7 @@ from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import read_detrac_xml
 from lmc_kornia.prepare import prepare
 
-from .test_train import CONF, TINY, _compose
+from .test_train import CONF, run_steps
 
 DETRAC = "ua_detrac_MVI_20011"
 
@@ -168,25 +168,10 @@ def test_malformed_pairs_line_names_file_and_line(tmp_path):
 
 @pytest.mark.realdata
 def test_data_detrac_trains_a_few_steps(data_dir, tmp_path):
-    from lmc_kornia.train import run
-
     out = tmp_path / "detrac.h5"
     prepare(_cfg(source="detrac", root=data_dir / DETRAC, output=out))
-    tiny = [o for o in TINY if not o.startswith(("data.n_range", "data.val_size"))]
-    cfg = _compose(
-        [
-            "+experiment=detrac",
-            f"data.train={out}",
-            f"data.test={out}",
-            "data.num_workers=0",
-            *tiny,
-            "trainer.max_steps=2",
-            "trainer.val_check_interval=2",
-            "lmf=null",
-        ],
-        tmp_path / "run",
-    )
-    summary = run(cfg)
+    data = ["+experiment=detrac", f"data.train={out}", f"data.test={out}", "data.num_workers=0", "lmf=null"]
+    summary = run_steps(data, tmp_path / "run", 2)
     assert summary["global_step"] == 2 and "f1" in summary["model"]
     assert Path(tmp_path / "run" / "lmc_refiner.pt").is_file()
 

@@ -39,6 +39,16 @@ TINY = [
     "lmf.k_e=16",
     "trainer.accelerator=cpu",
 ]
+# TINY for file-backed data (no generator options: n_range, val_size)
+TINY_FILES = [o for o in TINY if not o.startswith(("data.n_range", "data.val_size"))]
+
+
+def run_steps(overrides, out_dir, steps):
+    """Train ``steps`` steps of the TINY model on file-backed data (``overrides``), validating at the end."""
+    from lmc_kornia.train import run
+
+    steps_ = [f"trainer.max_steps={steps}", f"trainer.val_check_interval={steps}"]
+    return run(_compose([*TINY_FILES, *overrides, *steps_], out_dir))  # overrides may null a TINY group
 
 
 def _compose(overrides, out_dir=None):
@@ -103,10 +113,9 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
     if experiment in WEIGHT_EXPERIMENTS:
         cache = _tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
         data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
-        data += ["data.batch_size=2"]
         if experiment != "pose_sift_v1":
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
-        tiny = [t for t in TINY if not t.startswith("data.")]
+        tiny = TINY_FILES
     else:
         data, tiny = ["data=synthetic"], TINY
     cfg = _compose([f"+experiment={experiment}", *data, "+trainer.fast_dev_run=true", *tiny], tmp_path)

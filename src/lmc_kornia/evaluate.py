@@ -66,10 +66,9 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from lmc_kornia.data.geometry import essential_from_pose, pixels_to_camera, pixels_to_unit
-from lmc_kornia.data.oanet import point_to_line_distance
+from lmc_kornia.data.geometry import epipolar_labels, normalize_matches
 from lmc_kornia.lmf import laplacian_motion_fitting
-from lmc_kornia.matching import detect, match_attributes, putatives
+from lmc_kornia.matching import detect, match_attributes, putatives, read_gray
 from lmc_kornia.metrics import pose_auc, pose_error_deg, pose_map
 from lmc_kornia.refiner import LMCRefiner
 
@@ -87,23 +86,15 @@ def _hash(conf: Any) -> str:
     return hashlib.sha1(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def _read_gray(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise FileNotFoundError(f"image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return img
-
-
 class StageCache:
     """Features (per image) and matches (per pair) in two HDF5 files keyed by settings hashes.
 
     ``<cache_dir>/features-<hash>.h5``: one group per image path with ``xy``, ``response``,
-    ``size``, ``angle``, ``desc`` and the attribute ``hw``; ``matches-<hash>.h5`` (its hash
+    ``size``, ``angle``, ``desc`` and the image size ``hw``; ``matches-<hash>.h5`` (its hash
     includes the features') one group per pair with ``idx``, ``ratio``, ``mutual``, ``dist``.
     Groups are written under a temporary name and renamed, so an interrupted run leaves none
-    half-written. ``stats`` counts what was computed and what was read.
+    half-written (leftovers are dropped on opening). ``stats`` counts what was computed and what
+    was read, ``time_ms`` the time spent computing, per stage.
     """
 
     def __init__(self, cache_dir: str | Path, features: dict[str, Any], matching: dict[str, Any]) -> None:
@@ -113,70 +104,68 @@ class StageCache:
         root = Path(cache_dir)
         root.mkdir(parents=True, exist_ok=True)
         self.feat_path, self.match_path = root / f"features-{fh}.h5", root / f"matches-{mh}.h5"
+        for path in (self.feat_path, self.match_path):  # groups an interrupted run left half-written
+            with h5py.File(path, "a") as f:
+                for stale in [n for n in f if n.endswith(".partial")]:
+                    del f[stale]
         self.stats = {"features": {"computed": 0, "cached": 0}, "matches": {"computed": 0, "cached": 0}}
-        self.time_ms = {"features": 0.0, "matching": 0.0}
+        self.time_ms = {"features": 0.0, "matches": 0.0}
 
-    @staticmethod
-    def _key(s: str) -> str:
-        return s.replace("/", "|")
+    def _cached(
+        self, path: Path, key: str, stage: str, compute: Callable[[], dict[str, np.ndarray]]
+    ) -> dict[str, np.ndarray]:
+        """The arrays of group ``key`` in ``path``, computed (timed, written atomically) if absent."""
+        key = key.replace("/", "|")
+        with h5py.File(path, "r") as f:
+            if key in f:
+                self.stats[stage]["cached"] += 1
+                return {k: np.asarray(f[key][k]) for k in f[key]}
+        t0 = time.perf_counter()
+        data = compute()
+        self.time_ms[stage] += 1000 * (time.perf_counter() - t0)
+        self.stats[stage]["computed"] += 1
+        with h5py.File(path, "a") as f:
+            g = f.create_group(key + ".partial")
+            for k, v in data.items():
+                g.create_dataset(k, data=v)
+            f.move(key + ".partial", key)
+        return data
 
     def attributes(self, path: Path) -> tuple[dict[str, torch.Tensor], np.ndarray]:
         """The keypoint attribute dict of ``path`` and its image size ``(H, W)``."""
-        key = self._key(str(path.resolve()))
-        with h5py.File(self.feat_path, "a") as f:
-            for stale in [n for n in f if n.endswith(".partial")]:
-                del f[stale]
-            if key in f:
-                g = f[key]
-                self.stats["features"]["cached"] += 1
-                return {k: torch.from_numpy(np.asarray(g[k])) for k in g}, np.asarray(g.attrs["hw"])
-        t0 = time.perf_counter()
-        img = _read_gray(path)
-        hw = np.array(img.shape[:2], dtype=np.float64)
-        scale = 1.0
-        if self.features.get("resize_max") and max(img.shape) > self.features["resize_max"]:
-            scale = self.features["resize_max"] / max(img.shape)
-            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        attr = detect(
-            img,
-            self.features["detector"],
-            self.features["num_features"],
-            self.features["contrast_threshold"],
-            self.features.get("weights"),
-        )
-        attr["xy"] = (attr["xy"] + 0.5) / scale - 0.5 if scale != 1.0 else attr["xy"]
-        attr["size"] = attr["size"] / scale
-        self.time_ms["features"] += 1000 * (time.perf_counter() - t0)
-        self.stats["features"]["computed"] += 1
-        with h5py.File(self.feat_path, "a") as f:
-            g = f.create_group(key + ".partial")
-            for k, v in attr.items():
-                g.create_dataset(k, data=v.numpy())
-            g.attrs["hw"] = hw
-            f.move(key + ".partial", key)
-        return attr, hw
+
+        def compute() -> dict[str, np.ndarray]:
+            img = read_gray(path)
+            hw = np.array(img.shape[:2], dtype=np.float64)
+            scale = 1.0
+            if self.features.get("resize_max") and max(img.shape) > self.features["resize_max"]:
+                scale = self.features["resize_max"] / max(img.shape)
+                img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            attr = detect(
+                img,
+                self.features["detector"],
+                self.features["num_features"],
+                self.features["contrast_threshold"],
+                self.features.get("weights"),
+            )
+            attr["xy"] = (attr["xy"] + 0.5) / scale - 0.5 if scale != 1.0 else attr["xy"]
+            attr["size"] = attr["size"] / scale
+            return {**{k: v.numpy() for k, v in attr.items()}, "hw": hw}
+
+        data = self._cached(self.feat_path, str(path.resolve()), "features", compute)
+        hw = data.pop("hw")
+        return {k: torch.from_numpy(v) for k, v in data.items()}, hw
 
     def matches(
         self, name: str, a0: dict[str, torch.Tensor], a1: dict[str, torch.Tensor]
     ) -> dict[str, np.ndarray]:
         """The putative matches of pair ``name`` (cached)."""
-        key = self._key(name)
-        with h5py.File(self.match_path, "a") as f:
-            for stale in [n for n in f if n.endswith(".partial")]:
-                del f[stale]
-            if key in f:
-                self.stats["matches"]["cached"] += 1
-                return {k: np.asarray(f[key][k]) for k in f[key]}
-        t0 = time.perf_counter()
-        m = match_attributes(a0, a1, self.matching["matcher"], self.matching["ratio"])
-        self.time_ms["matching"] += 1000 * (time.perf_counter() - t0)
-        self.stats["matches"]["computed"] += 1
-        with h5py.File(self.match_path, "a") as f:
-            g = f.create_group(key + ".partial")
-            for k, v in m.items():
-                g.create_dataset(k, data=v)
-            f.move(key + ".partial", key)
-        return m
+        return self._cached(
+            self.match_path,
+            name,
+            "matches",
+            lambda: match_attributes(a0, a1, self.matching["matcher"], self.matching["ratio"]),
+        )
 
 
 def _pairs_records(cfg: DictConfig, cache: StageCache) -> list[Record]:
@@ -203,18 +192,11 @@ def _pairs_records(cfg: DictConfig, cache: StageCache) -> list[Record]:
         put = putatives(a0, a1, m)
         px = put["pixels"].astype(np.float64)
         k0, k1 = job["K0"], job["K1"]
-        xs = (
-            np.c_[pixels_to_camera(px[:, :2], k0), pixels_to_camera(px[:, 2:], k1)]
-            if len(px)
-            else np.zeros((0, 4))
-        )
-        f = np.linalg.inv(k1).T @ essential_from_pose(job["R"], job["t"]) @ np.linalg.inv(k0)
-        dist = point_to_line_distance(px, f) if len(px) else np.zeros(0)
-        idx = m["idx"]
+        idx = torch.from_numpy(m["idx"])
         records.append(
             {
                 "name": job["name"],
-                "xs": xs,
+                "xs": normalize_matches(px, k0, k1),
                 "norm": "intrinsics",
                 "pixels": px,
                 "K0": k0,
@@ -223,15 +205,15 @@ def _pairs_records(cfg: DictConfig, cache: StageCache) -> list[Record]:
                 "hw1": hw1,
                 "R": job["R"],
                 "t": job["t"],
-                "labels": np.where(dist < cfg.label_threshold_px, 1.0, -1.0),
+                "labels": epipolar_labels(px, k0, k1, job["R"], job["t"], cfg.label_threshold_px),
                 "ratio": put["ratio"],
                 "mutual": put["mutual"] > 0,
                 "image_feats": put["image_feats"],
                 "geom_feats": put["geom_feats"],
-                "angle0": a0["angle"][idx[:, 0]].numpy() if len(idx) else np.zeros(0),
-                "angle1": a1["angle"][idx[:, 1]].numpy() if len(idx) else np.zeros(0),
-                "size0": a0["size"][idx[:, 0]].numpy() if len(idx) else np.zeros(0),
-                "size1": a1["size"][idx[:, 1]].numpy() if len(idx) else np.zeros(0),
+                "angle0": a0["angle"][idx[:, 0]].numpy(),
+                "angle1": a1["angle"][idx[:, 1]].numpy(),
+                "size0": a0["size"][idx[:, 0]].numpy(),
+                "size1": a1["size"][idx[:, 1]].numpy(),
                 "image0": str(p0),
                 "image1": str(p1),
             }
@@ -283,9 +265,8 @@ def calibrated(rec: Record) -> tuple[np.ndarray, np.ndarray] | None:
     if rec["norm"] == "intrinsics":
         return rec["xs"][:, :2], rec["xs"][:, 2:]
     if "pixels" in rec and "K0" in rec:
-        return pixels_to_camera(rec["pixels"][:, :2], rec["K0"]), pixels_to_camera(
-            rec["pixels"][:, 2:], rec["K1"]
-        )
+        x = normalize_matches(rec["pixels"], rec["K0"], rec["K1"])
+        return x[:, :2], x[:, 2:]
     return None
 
 
@@ -500,18 +481,16 @@ class LMCNetPruner:
             return rec["xs"]
         px = rec.get("pixels")
         if want == "intrinsics" and px is not None and "K0" in rec:
-            return np.c_[pixels_to_camera(px[:, :2], rec["K0"]), pixels_to_camera(px[:, 2:], rec["K1"])]
+            return normalize_matches(px, rec["K0"], rec["K1"])
         if want == "image" and px is not None and "hw0" in rec:
-            return np.c_[pixels_to_unit(px[:, :2], rec["hw0"]), pixels_to_unit(px[:, 2:], rec["hw1"])]
+            return normalize_matches(px, hw0=rec["hw0"], hw1=rec["hw1"])
         if want == "intrinsics" and px is not None and "hw0" in rec and self.pseudo_focal:
             # no calibration: a plausible K (focal pseudo_focal x the long side, centred principal point)
             if not self.warned:
                 log.info("no intrinsics: lmcnet uses K with focal %.2f x the long side", self.pseudo_focal)
                 self.warned = True
-            return np.c_[
-                pixels_to_camera(px[:, :2], _pseudo_k(rec["hw0"], self.pseudo_focal)),
-                pixels_to_camera(px[:, 2:], _pseudo_k(rec["hw1"], self.pseudo_focal)),
-            ]
+            k0, k1 = (_pseudo_k(rec[k], self.pseudo_focal) for k in ("hw0", "hw1"))
+            return normalize_matches(px, k0, k1)
         if not self.warned:
             log.warning(
                 "the checkpoint expects %r coordinates but the data gives %r; lmcnet results will be poor",
@@ -722,11 +701,9 @@ def with_extra_outliers(rec: Record, fraction: float, rng: np.random.Generator) 
         new_px = lo + u * (hi - lo)
         out["pixels"] = np.r_[px, new_px]
         if rec["norm"] == "intrinsics" and "K0" in rec:
-            new = np.c_[
-                pixels_to_camera(new_px[:, :2], rec["K0"]), pixels_to_camera(new_px[:, 2:], rec["K1"])
-            ]
+            new = normalize_matches(new_px, rec["K0"], rec["K1"])
         elif rec["norm"] == "image" and "hw0" in rec:
-            new = np.c_[pixels_to_unit(new_px[:, :2], rec["hw0"]), pixels_to_unit(new_px[:, 2:], rec["hw1"])]
+            new = normalize_matches(new_px, hw0=rec["hw0"], hw1=rec["hw1"])
         else:
             lo, hi = rec["xs"].min(0), rec["xs"].max(0)
             new = lo + u * (hi - lo)
@@ -855,7 +832,7 @@ def load_records(cfg: DictConfig) -> tuple[list[Record], dict[str, Any]]:
         stages = {
             **cache.stats,
             "features_ms_per_pair": cache.time_ms["features"] / n,
-            "matching_ms_per_pair": cache.time_ms["matching"] / n,
+            "matching_ms_per_pair": cache.time_ms["matches"] / n,
             "cache": [str(cache.feat_path), str(cache.match_path)],
         }
         return records, stages

@@ -23,6 +23,7 @@ the plain nearest neighbour of every image-0 keypoint (``matcher="nn"``), or its
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -42,8 +43,6 @@ def _disk(weights: str | None) -> Any:
     if not weights:
         raise ValueError("detector 'disk' needs weights=<local DISK checkpoint> (nothing is downloaded)")
     if weights not in _DISK:
-        from pathlib import Path
-
         from kornia.feature import DISK
 
         if not Path(weights).is_file():
@@ -58,9 +57,25 @@ def _disk(weights: str | None) -> Any:
 MATCHERS = ("nn", "mnn", "snn")
 
 
-def _empty_attributes(dim: int = 128) -> dict[str, Tensor]:
+def read_gray(path: str | Path) -> np.ndarray:
+    """A grayscale ``uint8`` image ``(H, W)``.
+
+    Raises:
+        FileNotFoundError: ``image not found`` for a missing file, ``cannot read image`` for one
+            OpenCV cannot decode.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return img
+
+
+def _empty_attributes() -> dict[str, Tensor]:
     z = torch.zeros(0)
-    return {"xy": torch.zeros(0, 2), "response": z, "size": z, "angle": z, "desc": torch.zeros(0, dim)}
+    return {"xy": torch.zeros(0, 2), "response": z, "size": z, "angle": z, "desc": torch.zeros(0, 128)}
 
 
 def detect(
@@ -126,12 +141,14 @@ def match_attributes(
             "mutual": np.zeros(0, bool),
             "dist": np.zeros(0),
         }
-    dist, idx = match_nn(d0, d1)
+    # one distance matrix for the three matchers (what kornia computes for float32 on its own)
+    dm = torch.cdist(d0, d1)
+    dist, idx = match_nn(d0, d1, dm)
     # every image-0 keypoint's Lowe ratio (th=1 keeps them all, in image-0 order)
-    ratios, snn_idx = match_snn(d0, d1, th=1.0 + 1e-6)
+    ratios, snn_idx = match_snn(d0, d1, th=1.0 + 1e-6, dm=dm)
     r = np.ones(len(d0))
     r[snn_idx[:, 0].numpy()] = ratios[:, 0].numpy()
-    _, mnn_idx = match_mnn(d0, d1)
+    _, mnn_idx = match_mnn(d0, d1, dm)
     mutual = np.zeros(len(d0), bool)
     mutual[mnn_idx[:, 0].numpy()] = True
     i0 = idx[:, 0].numpy()

@@ -11,20 +11,22 @@ suite, so a silent change of weights or preprocessing is caught.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
-from lmc_kornia.data.geometry import essential_from_pose
-from lmc_kornia.data.oanet import point_to_line_distance
-from lmc_kornia.matching import detect_and_match
+from lmc_kornia.data.geometry import epipolar_labels, normalize_matches
+from lmc_kornia.evaluate import estimate_pose, prf
+from lmc_kornia.matching import detect_and_match, read_gray
 from lmc_kornia.metrics import pose_error_deg
+from lmc_kornia.prepare import pairs_jobs
 from lmc_kornia.refiner import LMCRefiner
 
 #: weight -> the fixed pair it is checked on
@@ -35,17 +37,16 @@ FIXED_PAIRS = {
 }
 
 
+#: the check's estimator: OpenCV RANSAC, SUN3D preset (1e-3, 0.99), OpenCV's default 1000 iterations
+_RANSAC = OmegaConf.create(
+    {"method": "ransac", "preset": "sun3d", "threshold": None, "confidence": None, "max_iters": 1000}
+)
+
+
 def recorded() -> dict[str, Any]:
     """The numbers recorded for each weight (``weights/fixed_pairs.json``)."""
     path = resources.files("lmc_kornia") / "weights" / "fixed_pairs.json"
     return json.loads(path.read_text()) if path.is_file() else {}
-
-
-def _gray(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return img
 
 
 def fixed_pair_result(weight: str, data_dir: str | Path) -> dict[str, Any]:
@@ -54,21 +55,23 @@ def fixed_pair_result(weight: str, data_dir: str | Path) -> dict[str, Any]:
     refiner = LMCRefiner.from_pretrained(weight).eval()
     uses_features = bool(refiner.net.conf.get("image_feats_dim"))
     pair = FIXED_PAIRS[weight]
+    job: dict[str, Any] = {}
     if pair.startswith("nerf_fox_a"):
         root = data_dir / "nerf_fox_a"
-        line = (root / "pairs_with_gt.txt").read_text().splitlines()[int(pair.split(":")[1])].split()
-        vals = np.array(line[4:], dtype=np.float64)
-        k0, k1, t01 = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:].reshape(4, 4)
-        img0, img1 = _gray(root / line[0]), _gray(root / line[1])
+        jobs = pairs_jobs(OmegaConf.create({"pairs_file": root / "pairs_with_gt.txt", "image_dir": root}))
+        job = next(itertools.islice(jobs, int(pair.split(":")[1]), None))
+        img0, img1 = read_gray(job["img0"]), read_gray(job["img1"])
         put = detect_and_match(img0, img1, {})
         px = put["pixels"].astype(np.float64)
-        f = np.linalg.inv(k1).T @ essential_from_pose(t01[:3, :3], t01[:3, 3]) @ np.linalg.inv(k0)
-        labels = np.where(point_to_line_distance(px, f) < 5.0, 1.0, -1.0)
-        calib: dict[str, torch.Tensor] = {"K0": torch.from_numpy(k0)[None], "K1": torch.from_numpy(k1)[None]}
+        labels = epipolar_labels(px, job["K0"], job["K1"], job["R"], job["t"], 5.0)
+        calib: dict[str, torch.Tensor] = {
+            "K0": torch.from_numpy(job["K0"])[None],
+            "K1": torch.from_numpy(job["K1"])[None],
+        }
     else:
         root = data_dir / "ua_detrac_MVI_20011"
         f0, f1 = (int(v) for v in pair.split(":")[1].split("-"))
-        img0, img1 = _gray(root / f"img{f0:05d}.jpg"), _gray(root / f"img{f1:05d}.jpg")
+        img0, img1 = read_gray(root / f"img{f0:05d}.jpg"), read_gray(root / f"img{f1:05d}.jpg")
         put = detect_and_match(img0, img1, {})
         px = put["pixels"].astype(np.float64)
         labels = detrac_labels(read_detrac_xml(root / "MVI_20011_v3.xml"), f0, f1, px)
@@ -83,25 +86,24 @@ def fixed_pair_result(weight: str, data_dir: str | Path) -> dict[str, Any]:
     with torch.no_grad():
         logits = refiner.score(kp[..., :2], kp[..., 2:], **calib, **feats)
     kept = (refiner.probabilities(logits) > refiner.threshold)[0].numpy()
-    scored = labels != 0
-    tp = float((kept & (labels > 0))[scored].sum())
+    precision, recall, _ = prf(kept, labels)
     out: dict[str, Any] = {
         "pair": pair,
         "matches": len(px),
         "kept": int(kept.sum()),
-        "precision": tp / max(float(kept[scored].sum()), 1.0),
-        "recall": tp / max(float((labels > 0).sum()), 1.0),
+        "precision": precision,
+        "recall": recall,
     }
-    if "K0" in calib:
-        x0 = cv2.undistortPoints(px[kept, None, :2], k0, None).reshape(-1, 2)
-        x1 = cv2.undistortPoints(px[kept, None, 2:], k1, None).reshape(-1, 2)
-        e, inl = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.99, threshold=1e-3)
-        _, r, t, _ = cv2.recoverPose(e[:3], x0, x1, np.eye(3), mask=inl)
+    if job:
+        x = normalize_matches(px[kept], job["K0"], job["K1"])
+        res = estimate_pose(x[:, :2], x[:, 2:], {}, _RANSAC)
+        if res is None:
+            raise RuntimeError(f"{weight}: RANSAC failed on the fixed pair {pair}")
         err = pose_error_deg(
-            torch.from_numpy(r)[None],
-            torch.from_numpy(t.ravel())[None],
-            torch.from_numpy(t01[:3, :3])[None],
-            torch.from_numpy(t01[:3, 3])[None],
+            torch.from_numpy(res[0])[None],
+            torch.from_numpy(res[1])[None],
+            torch.from_numpy(job["R"])[None],
+            torch.from_numpy(job["t"])[None],
         )
         out["pose_err_deg"] = float(err[0])
     return out

@@ -44,7 +44,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import cv2
 import hydra
 import numpy as np
 import torch
@@ -53,37 +52,22 @@ from tqdm import tqdm
 
 from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
-from lmc_kornia.data.geometry import essential_from_pose
-from lmc_kornia.data.oanet import point_to_line_distance
+from lmc_kornia.data.geometry import epipolar_labels, normalize_matches
 from lmc_kornia.data.warps import (
     dynamic_labels,
     dynamic_warp_pair,
     intrinsics_for,
     load_photo,
+    owner_at,
     static_labels,
     static_warp_pair,
 )
 from lmc_kornia.graph import laplacian_eigs
-from lmc_kornia.matching import DETECTORS, detect_and_match
+from lmc_kornia.matching import DETECTORS, detect_and_match, read_gray
 
 log = logging.getLogger(__name__)
 
 SOURCES = ("detrac", "pairs", "warps", "davis", "oanet_raw")
-
-
-def _read_gray(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return img
-
-
-def sift_nn(
-    img0: np.ndarray, img1: np.ndarray, num_features: int, contrast_threshold: float
-) -> dict[str, np.ndarray]:
-    """OpenCV SIFT on both images and plain nearest-neighbour matches from image 0 to image 1."""
-    conf = {"detector": "opencv_sift", "num_features": num_features, "contrast_threshold": contrast_threshold}
-    return detect_and_match(img0, img1, conf)
 
 
 def detrac_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
@@ -264,12 +248,8 @@ def davis_labels(pixels: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> np
     if len(pixels) == 0:
         return np.zeros(0)
 
-    def fg(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-        x = np.clip(np.round(p[:, 0]).astype(int), 0, m.shape[1] - 1)
-        y = np.clip(np.round(p[:, 1]).astype(int), 0, m.shape[0] - 1)
-        return m[y, x] > 127
-
-    a, b = fg(mask0, pixels[:, :2]), fg(mask1, pixels[:, 2:])
+    a = owner_at(pixels[:, :2], (mask0 > 127)[None]) == 0
+    b = owner_at(pixels[:, 2:], (mask1 > 127)[None]) == 0
     return np.where(a & b, 1.0, np.where(a | b, -1.0, 0.0))
 
 
@@ -320,7 +300,7 @@ def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np
     if job["source"] == "warps":
         img0, img1, info = _warp_pair(job, cfg)
     else:
-        img0, img1 = _read_gray(Path(job["img0"])), _read_gray(Path(job["img1"]))
+        img0, img1 = read_gray(job["img0"]), read_gray(job["img1"])
     if job["source"] == "oanet_raw":  # principal points relative to the image centre -> pixels
         job = dict(job, K0=job["K0"].copy(), K1=job["K1"].copy())
         for key, img in (("K0", img0), ("K1", img1)):
@@ -337,15 +317,13 @@ def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np
         else:
             data["labels"] = dynamic_labels(px, info, cfg["warp_threshold_px"])
     elif job["source"] == "davis":
-        data["labels"] = davis_labels(px, _read_gray(Path(job["mask0"])), _read_gray(Path(job["mask1"])))
+        data["labels"] = davis_labels(px, read_gray(job["mask0"]), read_gray(job["mask1"]))
     elif job["source"] == "detrac":
         seq = _SEQ_CACHE.get(job["xml"]) or _SEQ_CACHE.setdefault(job["xml"], read_detrac_xml(job["xml"]))
         data["labels"] = detrac_labels(seq, job["frame0"], job["frame1"], px)
     else:
         k0, k1, r, t = job["K0"], job["K1"], job["R"], job["t"]
-        f = np.linalg.inv(k1).T @ essential_from_pose(r, t) @ np.linalg.inv(k0)
-        dist = point_to_line_distance(px, f) if len(px) else np.zeros(0)
-        data["labels"] = np.where(dist < cfg["label_threshold_px"], 1.0, -1.0)
+        data["labels"] = epipolar_labels(px, k0, k1, r, t, cfg["label_threshold_px"])
         data.update(K0=k0, K1=k1, R=r, t=t)
     if cfg.get("cache_eigs"):
         data.update(_eigenpairs(data, cfg["cache_eigs"]))
@@ -354,13 +332,8 @@ def compute(job: dict[str, Any], cfg: dict[str, Any]) -> tuple[str, dict[str, np
 
 def _eigenpairs(data: dict[str, np.ndarray], eig: dict[str, Any]) -> dict[str, np.ndarray]:
     """``eigvals`` (k_e,), ``eigvecs`` (n, k_e) of the pair's normalised coordinates (as read back)."""
-    from lmc_kornia.data.geometry import pixels_to_camera, pixels_to_unit
-
     px = data["pixels"].astype(np.float64)
-    if "K0" in data:
-        xs = np.c_[pixels_to_camera(px[:, :2], data["K0"]), pixels_to_camera(px[:, 2:], data["K1"])]
-    else:
-        xs = np.c_[pixels_to_unit(px[:, :2], data["hw0"]), pixels_to_unit(px[:, 2:], data["hw1"])]
+    xs = normalize_matches(px, data.get("K0"), data.get("K1"), data["hw0"], data["hw1"])
     if len(xs) == 0:
         return {"eigvals": np.zeros(0), "eigvecs": np.zeros((0, 0))}
     vals, vecs = laplacian_eigs(torch.from_numpy(xs).float()[None], **eig)

@@ -31,7 +31,7 @@ from omegaconf import ListConfig
 from torch.utils.data import ConcatDataset, Dataset
 
 from lmc_kornia.data.base import SplitDataModule
-from lmc_kornia.data.geometry import essential_from_pose, pixels_to_camera, pixels_to_unit
+from lmc_kornia.data.geometry import essential_from_pose, normalize_matches
 from lmc_kornia.data.oanet import normalized_virtual_grid
 
 SCHEMA_VERSION = 1
@@ -149,19 +149,13 @@ class PreparedPairs(Dataset):
             "hw1": np.asarray(g["hw1"], dtype=np.float64),
         }
         if "K0" in g:
-            k0, k1 = np.asarray(g["K0"], dtype=np.float64), np.asarray(g["K1"], dtype=np.float64)
-            x0, x1 = pixels_to_camera(px[:, :2], k0), pixels_to_camera(px[:, 2:], k1)
-            item.update(K0=k0, K1=k1)
-            if "R" in g:
-                r, t = np.asarray(g["R"]), np.asarray(g["t"]).reshape(3)
-                virtual = normalized_virtual_grid(essential_from_pose(r, t))
-                item.update(
-                    R=r.astype(np.float32), t=t.astype(np.float32), virtual=virtual.astype(np.float32)
-                )
-        else:
-            x0 = pixels_to_unit(px[:, :2], np.asarray(g["hw0"]))
-            x1 = pixels_to_unit(px[:, 2:], np.asarray(g["hw1"]))
-        item["xs"] = np.concatenate([x0, x1], 1).astype(np.float32)
+            item.update(K0=np.asarray(g["K0"], dtype=np.float64), K1=np.asarray(g["K1"], dtype=np.float64))
+        if "R" in g:
+            r, t = np.asarray(g["R"]), np.asarray(g["t"]).reshape(3)
+            virtual = normalized_virtual_grid(essential_from_pose(r, t))
+            item.update(R=r.astype(np.float32), t=t.astype(np.float32), virtual=virtual.astype(np.float32))
+        xs = normalize_matches(px, item.get("K0"), item.get("K1"), item["hw0"], item["hw1"])
+        item["xs"] = xs.astype(np.float32)
         if self.features:
             item["image_feats"] = np.asarray(g["image_feats"], dtype=np.float32)
             item["geom_feats"] = np.asarray(g["geom_feats"], dtype=np.float32)

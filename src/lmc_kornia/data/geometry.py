@@ -1,4 +1,4 @@
-"""Small NumPy two-view helpers shared by the dataset readers and the preparation CLI."""
+"""Small NumPy two-view helpers shared by the dataset readers, the preparation CLI and evaluation."""
 
 from __future__ import annotations
 
@@ -28,3 +28,43 @@ def pixels_to_unit(pixels: np.ndarray, hw: np.ndarray | tuple[float, float]) -> 
     """
     h, w = float(hw[0]), float(hw[1])
     return pixels * np.array([2.0 / (w - 1), 2.0 / (h - 1)]) - 1.0
+
+
+def normalize_matches(
+    pixels: np.ndarray,
+    K0: np.ndarray | None = None,
+    K1: np.ndarray | None = None,
+    hw0: np.ndarray | None = None,
+    hw1: np.ndarray | None = None,
+) -> np.ndarray:
+    """Matches in pixels (n, 4) to the network's coordinates (n, 4): ``K^{-1}`` when ``K0``/``K1``
+    are given (the relative-pose setting), else ``[-1, 1]`` by the image sizes ``hw0``/``hw1``."""
+    if K0 is not None and K1 is not None:
+        return np.c_[pixels_to_camera(pixels[:, :2], K0), pixels_to_camera(pixels[:, 2:], K1)]
+    if hw0 is None or hw1 is None:
+        raise ValueError("normalize_matches needs K0 and K1, or hw0 and hw1")
+    return np.c_[pixels_to_unit(pixels[:, :2], hw0), pixels_to_unit(pixels[:, 2:], hw1)]
+
+
+def point_to_line_distance(xs: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Mean distance of each correspondence ``(n, 4)`` to its two epipolar lines under ``E``."""
+    h0 = np.c_[xs[:, :2], np.ones(len(xs))]
+    h1 = np.c_[xs[:, 2:], np.ones(len(xs))]
+    l1 = h0 @ E.T
+    l0 = h1 @ E
+    alg = np.abs((h1 * l1).sum(1))
+    d1 = alg / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
+    d0 = alg / np.maximum(np.linalg.norm(l0[:, :2], axis=1), 1e-12)
+    return 0.5 * (d0 + d1)
+
+
+def epipolar_labels(
+    pixels: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray, threshold_px: float
+) -> np.ndarray:
+    """Labels (n,) of pixel matches (n, 4) under a known pose: +1 when the mean
+    point-to-epipolar-line distance (in pixels, ``F = K1^{-T} [t]ₓ R K0^{-1}``) is below
+    ``threshold_px``, else −1."""
+    if len(pixels) == 0:
+        return np.zeros(0)
+    f = np.linalg.inv(K1).T @ essential_from_pose(R, t) @ np.linalg.inv(K0)
+    return np.where(point_to_line_distance(pixels, f) < threshold_px, 1.0, -1.0)

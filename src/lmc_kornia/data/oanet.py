@@ -23,23 +23,11 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from lmc_kornia.data.base import SplitDataModule
-from lmc_kornia.data.geometry import essential_from_pose
+from lmc_kornia.data.geometry import essential_from_pose, point_to_line_distance
 from lmc_kornia.data.synthetic import correct_to_epipolar
 
 OANET_GROUPS = ("xs", "ys", "Rs", "ts")
 LABEL_RULES = ("oanet", "reference")
-
-
-def point_to_line_distance(xs: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """Mean distance of each correspondence ``(n, 4)`` to its two epipolar lines under ``E``."""
-    h0 = np.c_[xs[:, :2], np.ones(len(xs))]
-    h1 = np.c_[xs[:, 2:], np.ones(len(xs))]
-    l1 = h0 @ E.T
-    l0 = h1 @ E
-    alg = np.abs((h1 * l1).sum(1))
-    d1 = alg / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
-    d0 = alg / np.maximum(np.linalg.norm(l0[:, :2], axis=1), 1e-12)
-    return 0.5 * (d0 + d1)
 
 
 def normalized_virtual_grid(E: np.ndarray, grid: int = 20) -> np.ndarray:

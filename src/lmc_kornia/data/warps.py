@@ -3,7 +3,7 @@
 The paper's training sets (YFCC100M, SUN3D, DETRAC) are tens of GB; what transfers to real
 images without them is real detections and real descriptor statistics. A pair is made from
 one photograph by a known warp, then matched exactly as a user's images would be (OpenCV
-SIFT 2000 + plain nearest neighbour, :func:`lmc_kornia.prepare.sift_nn`), and every putative
+SIFT 2000 + plain nearest neighbour, :func:`lmc_kornia.matching.detect_and_match`), and every putative
 match is labelled from the warp:
 
 - **static** (:func:`static_warp_pair`): a random homography (corner perturbation, rotation,
@@ -32,14 +32,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from lmc_kornia.matching import read_gray
+
 MAX_SIDE = 640
 
 
 def load_photo(path: str, max_side: int = MAX_SIDE) -> np.ndarray:
     """A grayscale ``uint8`` photograph, resized so its long side is at most ``max_side``."""
-    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
+    img = read_gray(path)
     s = max_side / max(img.shape[:2])
     if s < 1:
         img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
@@ -161,8 +161,9 @@ def dynamic_warp_pair(
     return photometric(rng, img0), photometric(rng, img1), info
 
 
-def _owner(pts: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """Index of the top-most object under each point (−1: background)."""
+def owner_at(pts: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """Index of the top-most of the ``(k, H, W)`` bool masks under each point ``(n, 2)``
+    (pixel rounded, clipped to the image; −1: none)."""
     k, h, w = masks.shape
     xi = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
@@ -177,7 +178,7 @@ def dynamic_labels(pixels: np.ndarray, info: dict[str, Any], threshold_px: float
     if len(pixels) == 0:
         return np.zeros(0)
     p0, p1 = pixels[:, :2], pixels[:, 2:]
-    o0, o1 = _owner(p0, info["masks0"]), _owner(p1, info["masks1"])
+    o0, o1 = owner_at(p0, info["masks0"]), owner_at(p1, info["masks1"])
     labels = np.where((o0 < 0) & (o1 < 0), 0.0, -1.0)
     for j, mot in enumerate(info["motions"]):
         sel = (o0 == j) & (o1 == j)
