@@ -19,6 +19,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 from pathlib import Path
@@ -31,23 +32,24 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
 
 from lmc_kornia import LMCRefiner  # noqa: E402
+from lmc_kornia.data.geometry import normalize_matches  # noqa: E402
+from lmc_kornia.evaluate import estimate_pose  # noqa: E402
+from lmc_kornia.matching import read_gray  # noqa: E402
 from lmc_kornia.metrics import pose_error_deg  # noqa: E402
+from lmc_kornia.prepare import pairs_jobs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def read_pair(data: Path, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Images (gray uint8), K0, K1 and T_0to1 of line ``index`` of ``nerf_fox_a/pairs_with_gt.txt``."""
+def read_pair(data: Path, index: int) -> dict:
+    """Line ``index`` of ``nerf_fox_a/pairs_with_gt.txt``: img0, img1, K0, K1, R, t."""
     folder = data / "nerf_fox_a"
-    line = (folder / "pairs_with_gt.txt").read_text().splitlines()[index].split()
-    im0 = cv2.imread(str(folder / line[0]), cv2.IMREAD_GRAYSCALE)
-    im1 = cv2.imread(str(folder / line[1]), cv2.IMREAD_GRAYSCALE)
-    if im0 is None or im1 is None:
-        raise FileNotFoundError(f"cannot read {line[0]} or {line[1]} in {folder}")
-    vals = np.array(line[4:], dtype=np.float64)
-    return im0, im1, vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:34].reshape(4, 4)
+    files = {"pairs_file": str(folder / "pairs_with_gt.txt"), "image_dir": str(folder)}
+    jobs = pairs_jobs(OmegaConf.create(files))
+    return next(itertools.islice(jobs, index, None))
 
 
 def resize(im: np.ndarray, k: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -121,7 +123,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("refined_matches.png"))
     args = p.parse_args()
 
-    im0, im1, k0, k1, t01 = read_pair(args.data, args.pair)
+    pair = read_pair(args.data, args.pair)
+    im0, im1, k0, k1 = read_gray(pair["img0"]), read_gray(pair["img1"]), pair["K0"], pair["K1"]
     long_side = min(args.long_side, 640) if args.matcher == "loftr" else args.long_side
     im0, k0 = resize(im0, k0, long_side)
     im1, k1 = resize(im1, k1, long_side)
@@ -136,21 +139,21 @@ def main() -> int:
     x0, x1 = out["keypoints0"].double().numpy(), out["keypoints1"].double().numpy()
     print(f"{args.matcher}: {len(kept)} putative matches, LMCRefiner kept {int(kept.sum())}")
 
-    r_gt, t_gt = torch.from_numpy(t01[:3, :3])[None], torch.from_numpy(t01[:3, 3])[None]
+    r_gt, t_gt = torch.from_numpy(pair["R"])[None], torch.from_numpy(pair["t"])[None]
+    # OpenCV RANSAC on K^-1 coordinates, 1 px threshold, confidence 0.99999 (lmc_kornia.evaluate's estimator)
+    thr = float(1.0 / k0[0, 0])
+    ransac = {"method": "ransac", "preset": "sun3d", "threshold": thr, "confidence": 0.99999}
     for name, sel in (("all putatives", np.ones_like(kept)), ("LMCRefiner inliers", kept)):
         if sel.sum() < 5:
             print(f"RANSAC on {name}: fewer than 5 matches, no pose")
             continue
-        n0 = cv2.undistortPoints(x0[sel][:, None], k0, None)[:, 0]
-        n1 = cv2.undistortPoints(x1[sel][:, None], k1, None)[:, 0]
-        e, inl = cv2.findEssentialMat(
-            n0, n1, np.eye(3), method=cv2.RANSAC, prob=0.99999, threshold=1.0 / k0[0, 0]
-        )
-        if e is None or e.shape != (3, 3):
+        x = normalize_matches(np.c_[x0[sel], x1[sel]], k0, k1)
+        res = estimate_pose(x[:, :2], x[:, 2:], {}, OmegaConf.create({**ransac, "max_iters": 1000}))
+        if res is None:
             print(f"RANSAC on {name}: failed")
             continue
-        _, r, t, _ = cv2.recoverPose(e, n0, n1, np.eye(3), mask=inl)
-        err = pose_error_deg(torch.from_numpy(r)[None], torch.from_numpy(t.ravel())[None], r_gt, t_gt)
+        r, t, inl = res
+        err = pose_error_deg(torch.from_numpy(r)[None], torch.from_numpy(t)[None], r_gt, t_gt)
         print(f"RANSAC on {name}: {int(inl.sum())} inliers, pose error max(R, t) = {float(err):.2f} deg")
 
     probs = out["inlier_probs"].numpy()
