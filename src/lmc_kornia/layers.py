@@ -43,10 +43,10 @@ def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     runs 3-5x slower than this GEMM for some lengths L (e.g. 2001 or 4000 at 128 channels) and
     1.4x faster for others, which made the network's time swing with N; the GEMM is steady.
     """
-    w = weight.reshape(weight.shape[0], -1)
+    w = weight.reshape(weight.shape[0], -1).expand(x.shape[0], -1, -1)
     if bias is None:
-        return torch.matmul(w, x)
-    return torch.baddbmm(bias.reshape(1, -1, 1), w.expand(x.shape[0], -1, -1), x)
+        return torch.bmm(w, x)
+    return torch.baddbmm(bias.reshape(1, -1, 1), w, x)
 
 
 class Conv1x1(nn.Conv1d):
