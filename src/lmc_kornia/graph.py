@@ -395,7 +395,8 @@ def _eigs_chebyshev(
     x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
     cut = upper * _FIRST_CUT
-    for it in range(max_iter + 1):
+    iters = max(1, max_iter)
+    for it in range(iters):
         y = _chebyshev_filter(lap, rows, x.reshape(b * n, p), degree, cut, upper)
         theta, x, lx = _rayleigh_ritz(lap, y.reshape(b, n, p).to(dtype))
         if bool((theta[:, -1] > upper).any()):
@@ -405,10 +406,10 @@ def _eigs_chebyshev(
         res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
         if bool((res <= tol * upper.reshape(b, 1)).all()):
             break
-        if it == max_iter:
+        if it == iters - 1:
             worst = float((res / upper.reshape(b, 1)).max())
             warnings.warn(
-                f"laplacian eigenpairs: not converged after {max_iter} iterations "
+                f"laplacian eigenpairs: not converged after {iters} iterations "
                 f"(relative residual {worst:.2e} > tol {tol:.0e})",
                 RuntimeWarning,
                 stacklevel=3,
@@ -464,7 +465,8 @@ def laplacian_eigenpairs(
             (``eigh``), ``"scipy"`` (``eigsh(which='SA')`` per item, the reference's way) or
             ``"auto"``: dense for items with at most ``dense_below`` real rows, else Chebyshev.
         tol: residual ``‖Lu − λu‖ <= tol·λ_max`` for every kept pair (Chebyshev only).
-        max_iter, degree: outer iterations and polynomial degree of the Chebyshev filter.
+        max_iter, degree: filter + Rayleigh-Ritz rounds (at least 1) and polynomial degree of the
+            Chebyshev filter.
         filter_dtype: dtype of the filter's sparse products (float32: twice as fast; the
             Rayleigh-Ritz steps and the residual test stay in ``lap``'s dtype). None: ``lap``'s.
         seed: seed of the random start block, so results are deterministic.
