@@ -83,6 +83,17 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     In eval mode (running statistics) it is exactly ``BatchNorm1d``.
     """
 
+    def eval_affine(self) -> tuple[Tensor, Tensor]:
+        """The eval-mode map ``BN(x) = scale · x + shift`` per channel, from the running statistics."""
+        assert self.running_mean is not None and self.running_var is not None
+        scale = torch.rsqrt(self.running_var + self.eps)
+        if self.weight is not None:
+            scale = self.weight * scale
+        shift = -self.running_mean * scale
+        if self.bias is not None:
+            shift = self.bias + shift
+        return scale, shift
+
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:  # type: ignore[override]
         if mask is None or not self.training or bool(mask.all()):
             return super().forward(x)
@@ -121,10 +132,7 @@ class NormActConv(nn.Module):
         bn = self.bn
         if self.in_eps is not None and mask is None and not bn.training and x.shape[-1] > 1:
             # eval: BN is a fixed affine map, folded into the instance norm's affine (one pass less)
-            assert bn.running_mean is not None and bn.running_var is not None
-            scale = torch.rsqrt(bn.running_var + bn.eps)
-            weight = scale if bn.weight is None else bn.weight * scale
-            bias = -bn.running_mean * weight if bn.bias is None else bn.bias - bn.running_mean * weight
+            weight, bias = bn.eval_affine()
             y = F.instance_norm(x, weight=weight.to(x.dtype), bias=bias.to(x.dtype), eps=self.in_eps)
             return self.conv(F.relu(y, inplace=True))
         if self.in_eps is not None:
@@ -183,11 +191,7 @@ class LCLayer(nn.Module):
         fold = not bn.training and bn.running_mean is not None and bn.running_var is not None
         if fold:
             # eval: BN(h) = scale h + shift, so scale W_in and absorb both biases
-            assert bn.running_mean is not None and bn.running_var is not None
-            scale = torch.rsqrt(bn.running_var + bn.eps)
-            if bn.weight is not None:
-                scale = bn.weight * scale
-            shift = -bn.running_mean * scale + (0.0 if bn.bias is None else bn.bias)
+            scale, shift = bn.eval_affine()
             w_in = scale[:, None] * w_in
             b_in = shift if b_in is None else scale * b_in + shift
         g = pointwise(x, w_in @ self.down.weight.flatten(1))
