@@ -245,7 +245,7 @@ def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monk
     assert 0.97 * dense.eigenvalues[-1] <= est <= lap.upper_bound() + 1e-12
     # a too-low estimate lets the filter amplify the top of the spectrum: the solver must notice
     # (Ritz values above it) and fall back to the Gershgorin bound, still converging
-    monkeypatch.setattr(graph, "lanczos_upper_bound", lambda lap, seed=0: 0.5 * est)
+    monkeypatch.setattr(graph, "lanczos_upper_bound", lambda lap, seed=0, gershgorin=None: 0.5 * est)
     lam, u = laplacian_eigenpairs(lap, 16, method="chebyshev")
     torch.testing.assert_close(lam[0], dense.eigenvalues[:16], atol=1e-8, rtol=0)
     torch.testing.assert_close(_projector(u[0]), _projector(dense.eigenvectors[:, :16]), atol=1e-5, rtol=0)

@@ -203,11 +203,14 @@ class GraphLaplacian:
         rows = i * n + np.flatnonzero(self.mask[i].cpu().numpy())
         return full[rows][:, rows].tocsr()
 
-    def upper_bound(self) -> Tensor:
-        """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`."""
+    def upper_bound(self, rows: Tensor | None = None) -> Tensor:
+        """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`.
+
+        ``rows``: :meth:`rows` when the caller has it already.
+        """
         b, n = self.shape
         radius = torch.zeros(b * n, dtype=self.diag.dtype, device=self.diag.device)
-        radius.index_add_(0, self.rows(), self.matrix.values().abs())
+        radius.index_add_(0, self.rows() if rows is None else rows, self.matrix.values().abs())
         return radius.reshape(b, n).amax(dim=1)
 
 
@@ -308,17 +311,20 @@ def _rayleigh_ritz(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tens
     return theta, q @ v, lq @ v
 
 
-def lanczos_upper_bound(lap: GraphLaplacian, steps: int = 10, seed: int = 0) -> Tensor:
+def lanczos_upper_bound(
+    lap: GraphLaplacian, steps: int = 10, seed: int = 0, gershgorin: Tensor | None = None
+) -> Tensor:
     """Upper estimate of the largest eigenvalue of every item, :math:`(B,)`.
 
     ``steps`` Lanczos steps from a random start; the estimate is the largest Ritz value plus its
     residual norm (Zhou, Saad et al. 2006, Sec. 4), capped by the Gershgorin bound. It is
     typically within a few percent of ``λ_max`` where Gershgorin overestimates by ~50 %, which
-    narrows the interval the Chebyshev filter must damp.
+    narrows the interval the Chebyshev filter must damp. ``gershgorin``: ``lap.upper_bound()``
+    when the caller has it already.
     """
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
-    gersh = lap.upper_bound()
+    gersh = lap.upper_bound() if gershgorin is None else gershgorin
     steps = max(1, min(steps, int(lap.mask.sum(1).min())))
     gen = torch.Generator(device="cpu").manual_seed(seed)
     v = (torch.rand(b, n, 1, generator=gen, dtype=dtype).to(dev) - 0.5) * lap.mask.unsqueeze(-1)
@@ -389,8 +395,9 @@ def _eigs_chebyshev(
     fd = filter_dtype or dtype
     p = min(int(lap.mask.sum(1).min()), k_e + max(8, int(_OVERSAMPLE * k_e)))
     rows = lap.rows()
-    upper = lanczos_upper_bound(lap, seed=seed) * 1.01
-    gersh = lap.upper_bound() * 1.01
+    gersh = lap.upper_bound(rows)
+    upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh) * 1.01
+    gersh = gersh * 1.01
     gen = torch.Generator(device="cpu").manual_seed(seed)
     x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
@@ -521,12 +528,13 @@ def _select(lap: GraphLaplacian, sel: Tensor) -> GraphLaplacian:
     crow = lap.matrix.crow_indices()
     starts, ends = crow[sel * n], crow[(sel + 1) * n]
     counts = ends - starts
+    offsets = torch.cumsum(counts, 0) - counts  # where each selected block starts in the new matrix
     # entries of the selected blocks, in order, shifted to their new block positions
-    pos = torch.repeat_interleave(starts - torch.cumsum(counts, 0) + counts, counts)
-    pos = pos + torch.arange(int(counts.sum()), device=crow.device)
+    pos = torch.repeat_interleave(starts - offsets, counts) + torch.arange(
+        int(counts.sum()), device=crow.device
+    )
     shift = torch.repeat_interleave((torch.arange(sel.numel(), device=sel.device) - sel) * n, counts)
     block_rows = crow.reshape(-1)[: b * n].reshape(b, n)[sel] - starts[:, None]
-    offsets = torch.cumsum(counts, 0) - counts
     new_crow = torch.cat([(block_rows + offsets[:, None]).reshape(-1), counts.sum().reshape(1)])
     matrix = _csr(new_crow, lap.matrix.col_indices()[pos] + shift, lap.matrix.values()[pos], sel.numel() * n)
     return GraphLaplacian(matrix, lap.diag[sel], lap.mask[sel], lap.knn_idx[sel], lap.knn_valid[sel])
