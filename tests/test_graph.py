@@ -268,3 +268,19 @@ def test_rayleigh_ritz_whitening_and_qr_paths_agree():
         q = torch.linalg.qr(y)[0]
         expected = torch.linalg.eigvalsh(q.transpose(1, 2) @ lap.matvec(q))
         torch.testing.assert_close(theta, expected, atol=1e-8, rtol=0)
+
+
+def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
+    # a cut at 0.99 λ_max maps λ = 0 to t ≈ -199, where T_24 overflows float32 unless the
+    # iterates are rescaled; real padded training batches reached this cut
+    import lmc_kornia.graph as graph
+
+    lap = graph_laplacian(torch.rand(1, 600, 4, dtype=torch.float64), dtype=torch.float64)
+    upper = graph.lanczos_upper_bound(lap) * 1.01
+    x = torch.randn(600, 16, dtype=torch.float32)
+    y = graph._chebyshev_filter(lap, lap.rows(), x, 24, 0.99 * upper, upper)
+    assert torch.isfinite(y).all()
+    # the filtered block leans on the low end: its Ritz values are the smallest eigenvalues
+    theta, _, _ = graph._rayleigh_ritz(lap, y.reshape(1, 600, 16).double())
+    lam = torch.linalg.eigvalsh(lap.to_dense()[0])
+    assert float(theta[0, 0]) < float(lam[40])

@@ -282,6 +282,9 @@ def graph_laplacian(
     return GraphLaplacian(matrix=matrix, diag=diag.reshape(b, n), mask=m, knn_idx=idx, knn_valid=valid)
 
 
+# per-degree growth <= 2·199 + 1 < 400, so 4 degrees stay below 400**4 ≈ 3e10, far inside float32
+_RESCALE_EVERY = 4
+
 # Rayleigh-Ritz whitens the block with the eigenpairs of its Gram matrix when that is
 # well conditioned: the Ritz vectors are then orthonormal to ~eps·cond(Gram) <= 2e-8
 _GRAM_MAX_COND = 1e8
@@ -357,9 +360,10 @@ def _chebyshev_filter(
     entry of ``lap.matrix``. ``T_m`` stays within ±1 on the damped interval and grows like
     ``cosh(m · acosh|t|)`` below it, so the wanted low end is amplified. ``M`` is formed once
     (its diagonal is stored), then every degree is one fused sparse ``addmm``:
-    ``y_{j+1} = 2 M y_j − y_{j−1}``. The growth is bounded by the filter's degree and the
-    first cut (at most ~``1e8`` here), well inside float32, and the block is re-orthonormalised
-    after each filter.
+    ``y_{j+1} = 2 M y_j − y_{j−1}``. A column grows by up to ``2|t| + 1`` per degree, with
+    ``|t| <= 199`` once the cut nears ``0.99 λ_max`` (as it does for small items), so every
+    ``_RESCALE_EVERY`` degrees both iterates are divided by the column maxima: without that a
+    float32 filter of degree 24 overflowed to inf/NaN on real training batches.
     """
     _, n = lap.shape
     mat = lap.matrix
@@ -376,6 +380,11 @@ def _chebyshev_filter(
             y_prev, y = y, torch.addmm(y_prev, m, y, beta=-1.0, alpha=2.0)
         else:
             y_prev, y = y, y_prev.addmm_(m, y, beta=-1.0, alpha=2.0)
+        if j % _RESCALE_EVERY == 0:
+            # the recurrence is linear in (y_j, y_{j-1}): scaling both columns alike keeps it exact
+            s = y.abs().amax(0, keepdim=True).clamp_min(torch.finfo(y.dtype).tiny).reciprocal()
+            y.mul_(s)
+            y_prev.mul_(s)
     return y
 
 
