@@ -66,7 +66,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from lmc_kornia.data.geometry import epipolar_labels, normalize_matches
+from lmc_kornia.data.geometry import centred_intrinsics, epipolar_labels, normalize_matches
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.matching import detect, match_attributes, putatives, read_gray
 from lmc_kornia.metrics import pose_auc, pose_error_deg, pose_map
@@ -455,12 +455,6 @@ def prune_gms(rec: Record, cfg: DictConfig) -> np.ndarray:
     return kept
 
 
-def _pseudo_k(hw: np.ndarray, focal: float) -> np.ndarray:
-    h, w = float(hw[0]), float(hw[1])
-    f = focal * max(h, w)
-    return np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
-
-
 class LMCNetPruner:
     """The ``lmcnet`` pruner: an :class:`LMCRefiner` (``checkpoint``) on a record's coordinates,
     normalised as the checkpoint expects where the record allows; a K^{-1} model on pairs with
@@ -489,7 +483,7 @@ class LMCNetPruner:
             if not self.warned:
                 log.info("no intrinsics: lmcnet uses K with focal %.2f x the long side", self.pseudo_focal)
                 self.warned = True
-            k0, k1 = (_pseudo_k(rec[k], self.pseudo_focal) for k in ("hw0", "hw1"))
+            k0, k1 = (centred_intrinsics(rec[k], self.pseudo_focal) for k in ("hw0", "hw1"))
             return normalize_matches(px, k0, k1)
         if not self.warned:
             log.warning(

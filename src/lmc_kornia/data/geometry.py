@@ -30,6 +30,14 @@ def pixels_to_unit(pixels: np.ndarray, hw: np.ndarray | tuple[float, float]) -> 
     return pixels * np.array([2.0 / (w - 1), 2.0 / (h - 1)]) - 1.0
 
 
+def centred_intrinsics(hw: np.ndarray | tuple[float, float], focal_ratio: float) -> np.ndarray:
+    """A pinhole ``K`` (3, 3) with focal ``focal_ratio`` x the long side of ``hw = (H, W)`` and
+    the principal point at the image centre."""
+    h, w = float(hw[0]), float(hw[1])
+    f = focal_ratio * max(h, w)
+    return np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
+
+
 def normalize_matches(
     pixels: np.ndarray,
     K0: np.ndarray | None = None,

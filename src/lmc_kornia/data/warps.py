@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from lmc_kornia.data.geometry import centred_intrinsics
 from lmc_kornia.matching import read_gray
 
 MAX_SIDE = 640
@@ -190,6 +191,4 @@ def dynamic_labels(pixels: np.ndarray, info: dict[str, Any], threshold_px: float
 
 def intrinsics_for(rng: np.random.Generator, hw: tuple[int, int]) -> np.ndarray:
     """A plausible pinhole ``K`` (focal 0.7-1.3 x the long side, principal point at the centre)."""
-    h, w = hw
-    f = rng.uniform(0.7, 1.3) * max(h, w)
-    return np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    return centred_intrinsics(hw, rng.uniform(0.7, 1.3))
