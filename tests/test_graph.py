@@ -272,15 +272,33 @@ def test_rayleigh_ritz_whitening_and_qr_paths_agree():
 
 def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
     # a cut at 0.99 λ_max maps λ = 0 to t ≈ -199, where T_24 overflows float32 unless the
-    # iterates are rescaled; real padded training batches reached this cut
+    # iterates are rescaled; real padded training batches reached this cut. Two items with
+    # very different growth (cuts 0.99 and 0.1 λ_max): each is rescaled by its own maximum.
     import lmc_kornia.graph as graph
 
-    lap = graph_laplacian(torch.rand(1, 600, 4, dtype=torch.float64), dtype=torch.float64)
+    lap = graph_laplacian(torch.rand(2, 600, 4, dtype=torch.float64), dtype=torch.float64)
     upper = graph.lanczos_upper_bound(lap) * 1.01
-    x = torch.randn(600, 16, dtype=torch.float32)
-    y = graph._chebyshev_filter(lap, lap.rows(), x, 24, 0.99 * upper, upper)
+    x = torch.randn(2 * 600, 16, dtype=torch.float32)
+    cut = upper * torch.tensor([0.99, 0.1], dtype=torch.float64)
+    y = graph._chebyshev_filter(lap, lap.rows(), x, 24, cut, upper)
     assert torch.isfinite(y).all()
-    # the filtered block leans on the low end: its Ritz values are the smallest eigenvalues
-    theta, _, _ = graph._rayleigh_ritz(lap, y.reshape(1, 600, 16).double())
-    lam = torch.linalg.eigvalsh(lap.to_dense()[0])
-    assert float(theta[0, 0]) < float(lam[40])
+    # each filtered item leans on its low end: its Ritz values are the smallest eigenvalues
+    theta, _, _ = graph._rayleigh_ritz(lap, y.reshape(2, 600, 16).double())
+    lam = torch.linalg.eigvalsh(lap.to_dense())
+    assert (theta[:, 0] < lam[:, 40]).all()
+    # and equals filtering the item alone, and the unscaled recurrence in float64 (both up to
+    # the positive column scales of the rescaling)
+    second = graph._select(lap, torch.tensor([1]))
+    alone = graph._chebyshev_filter(second, second.rows(), x[600:], 24, cut[1:], upper[1:])
+    dense = second.to_dense()[0]
+    c, e = (upper[1] + cut[1]) / 2, (upper[1] - cut[1]) / 2
+    mat = (dense - c * torch.eye(600, dtype=torch.float64)) / e
+    t_prev, t = x[600:].double(), mat @ x[600:].double()
+    for _ in range(23):
+        t_prev, t = t, 2 * mat @ t - t_prev
+
+    def unit(v: torch.Tensor) -> torch.Tensor:
+        return v / v.norm(dim=0, keepdim=True)
+
+    torch.testing.assert_close(unit(y[600:]), unit(alone), atol=1e-6, rtol=0)
+    torch.testing.assert_close(unit(y[600:]).double(), unit(t), atol=1e-5, rtol=0)

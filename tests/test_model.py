@@ -269,3 +269,31 @@ def test_pointwise_conv_equals_conv1d():
     for n in (1, 7, 2001):
         x = torch.randn(3, 5, n, dtype=torch.float64)
         torch.testing.assert_close(ours(x), ref(x), atol=1e-12, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fast_instance_norm_equals_torch_instance_norm(dtype):
+    import torch.nn.functional as F
+
+    from lmc_kornia.layers import instance_norm_affine
+
+    torch.manual_seed(0)
+    # float32 is compared with the exact (float64) norm of the same inputs, as torch's own
+    # float32 instance norm is off by up to ~2e-5 on these channels
+    tol = 5e-5 if dtype == torch.float32 else 1e-12
+    for b, n in ((1, 2000), (3, 7), (2, 2)):
+        # channels with |mean| / std up to 1e3: the two-pass variance must not cancel
+        x = torch.randn(b, 6, n, dtype=dtype) * torch.logspace(-2, 1, 6, dtype=dtype)[:, None]
+        x = x + torch.tensor([10.0, 1.0, -5.0, 10.0, 100.0, 0.0], dtype=dtype)[:, None]
+        w, bias = torch.rand(6, dtype=dtype), torch.randn(6, dtype=dtype)
+        ref = F.instance_norm(x.double(), weight=w.double(), bias=bias.double(), eps=1e-3).to(dtype)
+        with torch.no_grad():
+            torch.testing.assert_close(instance_norm_affine(x, w, bias, 1e-3), ref, atol=tol, rtol=tol)
+            # a transposed (non-contiguous) input, as the order-aware filter passes
+            xt = x.transpose(1, 2).contiguous().transpose(1, 2)
+            torch.testing.assert_close(instance_norm_affine(xt, w, bias, 1e-3), ref, atol=tol, rtol=tol)
+    # with gradients required it differentiates like torch's (batch norm's statistics cannot)
+    x = torch.randn(2, 4, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(4, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, w, bias: instance_norm_affine(x, w, bias, 1e-5), (x, w, bias))

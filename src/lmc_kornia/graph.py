@@ -294,15 +294,20 @@ def _rayleigh_ritz(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tens
     """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
 
     Returns ``(θ, X, LX)`` with ``X`` orthonormal. The projection ``Wᵀ yᵀ L y W`` uses the
-    whitening ``W = V Λ^{-1/2}`` of ``S = yᵀy = V Λ Vᵀ`` (two small ``p x p`` eigh, no
-    ``N x p`` factorisation); a block too ill-conditioned for it (``cond(S) > 1e8``) takes a
+    whitening ``W = D V Λ^{-1/2}`` of ``S = yᵀy``, ``D S D = V Λ Vᵀ`` with ``D`` the inverse
+    column norms (two small ``p x p`` eigh, no ``N x p`` factorisation); a block too
+    ill-conditioned for it (``cond(D S D) > 1e8``) takes a
     Householder QR first. A filtered block has ``cond(y)`` in the hundreds, so the QR is rare.
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
-    gram_vals, gram_vecs = torch.linalg.eigh(yt @ y)
+    gram = yt @ y
+    # Jacobi scaling first, S' = D S D with unit diagonal: the filter leaves columns of very
+    # different norms, and equilibrating them takes cond(S) down to (near) its optimum
+    scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
+    gram_vals, gram_vecs = torch.linalg.eigh(gram * scale.unsqueeze(1) * scale.unsqueeze(2))
     if bool((gram_vals[:, :1] * _GRAM_MAX_COND > gram_vals[:, -1:]).all()):
-        white = gram_vecs * gram_vals.rsqrt().unsqueeze(1)
+        white = scale.unsqueeze(2) * gram_vecs * gram_vals.rsqrt().unsqueeze(1)
         h = white.transpose(1, 2) @ (yt @ ly) @ white
         theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
         v = white @ w
@@ -362,10 +367,13 @@ def _chebyshev_filter(
     (its diagonal is stored), then every degree is one fused sparse ``addmm``:
     ``y_{j+1} = 2 M y_j − y_{j−1}``. A column grows by up to ``2|t| + 1`` per degree, with
     ``|t| <= 199`` once the cut nears ``0.99 λ_max`` (as it does for small items), so every
-    ``_RESCALE_EVERY`` degrees both iterates are divided by the column maxima: without that a
-    float32 filter of degree 24 overflowed to inf/NaN on real training batches.
+    ``_RESCALE_EVERY`` degrees both iterates are divided by the 1-norms of the columns of
+    each item: without that a float32 filter of degree 24 overflowed to inf/NaN on real
+    training batches. Per column, not per item, since the columns' growth can differ by more
+    than float32's range; 1-norms, not maxima, since torch's column ``amax`` of a row-major
+    ``(N, 48)`` block is a slow strided reduction (5x a column sum, 13 % of the filter).
     """
-    _, n = lap.shape
+    b, n = lap.shape
     mat = lap.matrix
     e = (upper - cut) / 2
     c = (upper + cut) / 2
@@ -381,10 +389,11 @@ def _chebyshev_filter(
         else:
             y_prev, y = y, y_prev.addmm_(m, y, beta=-1.0, alpha=2.0)
         if j % _RESCALE_EVERY == 0:
-            # the recurrence is linear in (y_j, y_{j-1}): scaling both columns alike keeps it exact
-            s = y.abs().amax(0, keepdim=True).clamp_min(torch.finfo(y.dtype).tiny).reciprocal()
-            y.mul_(s)
-            y_prev.mul_(s)
+            # the recurrence is linear in (y_j, y_{j-1}): scaling both alike keeps it exact
+            yb = y.view(b, n, -1)
+            s = yb.abs().sum(1, keepdim=True).clamp_min(torch.finfo(y.dtype).tiny).reciprocal()
+            yb.mul_(s)
+            y_prev.view(b, n, -1).mul_(s)
     return y
 
 
@@ -399,6 +408,8 @@ def _eigs_chebyshev(
 ) -> tuple[Tensor, Tensor]:
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
+    # (a float32 Rayleigh-Ritz, tried for the rounds that only steer the block, squares cond(y)
+    # in its Gram matrix: k_e = 128 then needed a round more)
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
     fd = filter_dtype or dtype

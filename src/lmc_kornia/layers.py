@@ -76,6 +76,33 @@ def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
     return (x - mean) * torch.rsqrt(var + eps) * w
 
 
+def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> Tensor:
+    """``weight · IN(x) + bias`` per channel, for an unmasked :math:`(B, C, N)`, ``N > 1``.
+
+    The same numbers as ``F.instance_norm(x, weight=weight, bias=bias, eps=eps)`` up to rounding,
+    about 3x faster on CPU: the statistics are two plain reductions over the contiguous last
+    axis (the mean, then the norm of ``x − mean``: the two-pass variance, no cancellation) and
+    the map is one eval-mode ``batch_norm`` pass with them as its "running" statistics. Torch's
+    own instance norm runs a training-mode batch norm on a ``(1, B C, N)`` view, whose Welford
+    statistics took 3/4 of its ~240 µs at ``(1, 128, 2000)``; it was a fifth of the network's time.
+    With gradients required it is ``F.instance_norm`` (batch norm has no gradient for its
+    running statistics).
+
+    Args:
+        x: :math:`(B, C, N)`; weight, bias: :math:`(C,)`.
+    """
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+        # batch_norm does not differentiate through its running statistics: the autograd path
+        return F.instance_norm(x, weight=weight, bias=bias, eps=eps)
+    b, c, n = x.shape
+    mean = x.sum(-1) / n
+    var = torch.linalg.vector_norm(x - mean.unsqueeze(-1), dim=-1).square_() / n
+    if b == 1:
+        return F.batch_norm(x, mean[0], var[0], weight, bias, False, 0.0, eps)
+    stats = (mean.reshape(-1), var.reshape(-1), weight.repeat(b), bias.repeat(b))
+    return F.batch_norm(x.reshape(1, b * c, n), *stats, False, 0.0, eps).reshape(b, c, n)
+
+
 class MaskedBatchNorm(nn.BatchNorm1d):
     """``BatchNorm1d`` over ``(B, C, N)`` whose training statistics count real rows only.
 
@@ -133,7 +160,7 @@ class NormActConv(nn.Module):
         if self.in_eps is not None and mask is None and not bn.training and x.shape[-1] > 1:
             # eval: BN is a fixed affine map, folded into the instance norm's affine (one pass less)
             weight, bias = bn.eval_affine()
-            y = F.instance_norm(x, weight=weight.to(x.dtype), bias=bias.to(x.dtype), eps=self.in_eps)
+            y = instance_norm_affine(x, weight.to(x.dtype), bias.to(x.dtype), self.in_eps)
             return self.conv(F.relu(y, inplace=True))
         if self.in_eps is not None:
             x = instance_norm(x, mask, self.in_eps)
