@@ -302,3 +302,30 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
 
     torch.testing.assert_close(unit(y[600:]), unit(alone), atol=1e-6, rtol=0)
     torch.testing.assert_close(unit(y[600:]).double(), unit(t), atol=1e-5, rtol=0)
+
+
+def test_locked_pairs_give_the_dense_eigenpairs_in_a_batch(monkeypatch):
+    # k_e = 64 at N = 800: the leading pairs reach the filter's floor after two rounds and are
+    # locked, so later rounds filter fewer columns; the result must not notice
+    import lmc_kornia.graph as graph
+    from lmc_kornia.data import SyntheticConfig, sample_pair
+
+    widths = []
+    filt = graph._chebyshev_filter
+
+    def spy(lap, rows, x, degree, cut, upper):
+        widths.append(x.shape[1])
+        return filt(lap, rows, x, degree, cut, upper)
+
+    monkeypatch.setattr(graph, "_chebyshev_filter", spy)
+    cfg = SyntheticConfig(n_range=(800, 800))
+    xs = torch.stack([torch.from_numpy(sample_pair(s, cfg)["xs"]) for s in (3, 4)])
+    lap = graph_laplacian(xs.double(), dtype=torch.float64)
+    lam, u = laplacian_eigenpairs(lap, 64, method="chebyshev")
+    assert widths[0] == 96 and min(widths) < 96  # locking happened
+    lam_d, u_d = laplacian_eigenpairs(lap, 64, method="dense")
+    torch.testing.assert_close(lam, lam_d, atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u), _projector(u_d), atol=1e-5, rtol=0)
+    eye = torch.eye(64, dtype=torch.float64).expand(2, 64, 64)
+    torch.testing.assert_close(u.transpose(1, 2) @ u, eye, atol=1e-10, rtol=0)
+    assert (lam[:, 1:] >= lam[:, :-1]).all()

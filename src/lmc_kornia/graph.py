@@ -397,6 +397,13 @@ def _chebyshev_filter(
     return y
 
 
+# pairs are locked once their residual is this fraction of the tolerance: a float32 filter
+# leaves residuals of ~0.06-0.09 tol (at tol = 1e-6), its floor, so only pairs that cannot get
+# better are frozen. Locking at the tolerance itself froze pairs 10x less accurate than those
+# of the last round: the reference logits with on-the-fly eigenpairs then moved by 2e-3
+_LOCK_BELOW = 0.12
+
+
 def _eigs_chebyshev(
     lap: GraphLaplacian,
     k_e: int,
@@ -406,6 +413,14 @@ def _eigs_chebyshev(
     seed: int,
     filter_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor]:
+    """Chebyshev-filtered subspace iteration with locking of converged leading pairs.
+
+    Every round filters the block, projects out the locked eigenvectors and runs Rayleigh-Ritz
+    on what is left. Pairs ``0 .. l−1`` whose residuals are all below ``_LOCK_BELOW`` times the
+    tolerance in every item are locked (hard locking: kept as they are, no longer filtered), so
+    a last round that only fixes a few pairs near ``λ_{k_e}`` filters ``p − l`` columns (e.g.
+    27 of 48 at N = 2000; with k_e = 128, 80-90 of 192).
+    """
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
     # (a float32 Rayleigh-Ritz, tried for the rounds that only steer the block, squares cond(y)
@@ -419,31 +434,55 @@ def _eigs_chebyshev(
     upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh) * 1.01
     gersh = gersh * 1.01
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
+    start = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
     cut = upper * _FIRST_CUT
     iters = max(1, max_iter)
+    locked = 0  # leading columns of x (all items) that are converged and no longer filtered
+    x = theta = res = torch.empty(0)
     for it in range(iters):
-        y = _chebyshev_filter(lap, rows, x.reshape(b * n, p), degree, cut, upper)
-        theta, x, lx = _rayleigh_ritz(lap, y.reshape(b, n, p).to(dtype))
+        xa = start if it == 0 else x[..., locked:].to(fd)
+        y = _chebyshev_filter(lap, rows, xa.reshape(b * n, p - locked), degree, cut, upper)
+        y = y.reshape(b, n, p - locked).to(dtype)
+        if locked:
+            # the filter amplifies what is left of the locked (lowest) directions most: remove it
+            xl = x[..., :locked]
+            y = y - xl @ (xl.transpose(1, 2) @ y)
+        theta_a, x_a, lx_a = _rayleigh_ritz(lap, y)
+        res_a = (lx_a - x_a * theta_a.unsqueeze(1)).norm(dim=1)
+        if locked:
+            theta = torch.cat([theta[:, :locked], theta_a], 1)
+            x = torch.cat([x[..., :locked], x_a], 2)
+            res = torch.cat([res[:, :locked], res_a], 1)
+            if bool((theta_a[:, 0] < theta[:, locked - 1]).any()):
+                order = theta.argsort(dim=1)
+                theta, res = theta.gather(1, order), res.gather(1, order)
+                x = x.gather(2, order.unsqueeze(1).expand(b, n, p))
+        else:
+            theta, x, res = theta_a, x_a, res_a
         if bool((theta[:, -1] > upper).any()):
             # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
             # eigenvector): fall back to the safe Gershgorin bound
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
-        res = (lx[..., :k_e] - x[..., :k_e] * theta[:, None, :k_e]).norm(dim=1)
-        if bool((res <= tol * upper.reshape(b, 1)).all()):
+        rel = res[:, :k_e] / (tol * upper.reshape(b, 1))
+        converged = rel <= 1
+        if bool(converged.all()):
             break
         if it == iters - 1:
-            worst = float((res / upper.reshape(b, 1)).max())
             warnings.warn(
                 f"laplacian eigenpairs: not converged after {iters} iterations "
-                f"(relative residual {worst:.2e} > tol {tol:.0e})",
+                f"(relative residual {float(rel.max()) * tol:.2e} > tol {tol:.0e})",
                 RuntimeWarning,
                 stacklevel=3,
             )
             break
+        # lock the leading run of pairs at the filter's precision floor in every item (never all
+        # of the block): pairs only just below the tolerance keep improving, as without locking
+        at_floor = (rel <= _LOCK_BELOW).to(torch.int32)
+        locked = min(int(at_floor.cumprod(1).sum(1).min()), p - 1)
+        if locked < p // 4:
+            locked = 0  # too few to pay for the projection and the concatenations
         cut = torch.minimum(theta[:, -1], upper * 0.99)
-        x = x.to(fd)
     return theta[:, :k_e], x[..., :k_e]
 
 
