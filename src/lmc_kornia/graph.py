@@ -413,13 +413,13 @@ def _eigs_chebyshev(
     seed: int,
     filter_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Chebyshev-filtered subspace iteration with locking of converged leading pairs.
+    """Chebyshev-filtered subspace iteration with locking of converged pairs.
 
-    Every round filters the block, projects out the locked eigenvectors and runs Rayleigh-Ritz
-    on what is left. Pairs ``0 .. l−1`` whose residuals are all below ``_LOCK_BELOW`` times the
-    tolerance in every item are locked (hard locking: kept as they are, no longer filtered), so
-    a last round that only fixes a few pairs near ``λ_{k_e}`` filters ``p − l`` columns (e.g.
-    27 of 48 at N = 2000; with k_e = 128, 80-90 of 192).
+    Every round filters the active block, projects out the locked eigenvectors and runs
+    Rayleigh-Ritz on what is left. A column of the active block is locked (hard locking: kept
+    as it is, no longer filtered) when, in every item, it is one of the ``k_e`` wanted pairs
+    and its residual is below ``_LOCK_BELOW`` times the tolerance. A last round that only
+    fixes a few pairs then filters the rest: e.g. 20-30 of 48 columns at N = 2000, k_e = 32.
     """
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
@@ -434,55 +434,55 @@ def _eigs_chebyshev(
     upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh) * 1.01
     gersh = gersh * 1.01
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    start = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
+    x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
     cut = upper * _FIRST_CUT
     iters = max(1, max_iter)
-    locked = 0  # leading columns of x (all items) that are converged and no longer filtered
-    x = theta = res = torch.empty(0)
+    # the locked pairs (eigenvectors, eigenvalues, residuals); x, theta: the active block
+    x_l = torch.zeros(b, n, 0, dtype=dtype, device=dev)
+    theta_l = res_l = torch.zeros(b, 0, dtype=dtype, device=dev)
     for it in range(iters):
-        xa = start if it == 0 else x[..., locked:].to(fd)
-        y = _chebyshev_filter(lap, rows, xa.reshape(b * n, p - locked), degree, cut, upper)
-        y = y.reshape(b, n, p - locked).to(dtype)
-        if locked:
+        pa = x.shape[-1]
+        y = _chebyshev_filter(lap, rows, x.to(fd).reshape(b * n, pa), degree, cut, upper)
+        y = y.reshape(b, n, pa).to(dtype)
+        if x_l.shape[-1]:
             # the filter amplifies what is left of the locked (lowest) directions most: remove it
-            xl = x[..., :locked]
-            y = y - xl @ (xl.transpose(1, 2) @ y)
-        theta_a, x_a, lx_a = _rayleigh_ritz(lap, y)
-        res_a = (lx_a - x_a * theta_a.unsqueeze(1)).norm(dim=1)
-        if locked:
-            theta = torch.cat([theta[:, :locked], theta_a], 1)
-            x = torch.cat([x[..., :locked], x_a], 2)
-            res = torch.cat([res[:, :locked], res_a], 1)
-            if bool((theta_a[:, 0] < theta[:, locked - 1]).any()):
-                order = theta.argsort(dim=1)
-                theta, res = theta.gather(1, order), res.gather(1, order)
-                x = x.gather(2, order.unsqueeze(1).expand(b, n, p))
-        else:
-            theta, x, res = theta_a, x_a, res_a
+            y = y - x_l @ (x_l.transpose(1, 2) @ y)
+        theta, x, lx = _rayleigh_ritz(lap, y)
+        res = (lx - x * theta.unsqueeze(1)).norm(dim=1)
         if bool((theta[:, -1] > upper).any()):
             # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
             # eigenvector): fall back to the safe Gershgorin bound
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
-        rel = res[:, :k_e] / (tol * upper.reshape(b, 1))
-        converged = rel <= 1
-        if bool(converged.all()):
+        # rank of every active pair among all pairs, locked ones included (both are sorted)
+        rank = torch.arange(pa, device=dev) + (theta_l.unsqueeze(1) < theta.unsqueeze(2)).sum(2)
+        wanted = rank < k_e
+        rel = res / (tol * upper.reshape(b, 1))
+        if bool((rel[wanted] <= 1).all()):
             break
         if it == iters - 1:
             warnings.warn(
                 f"laplacian eigenpairs: not converged after {iters} iterations "
-                f"(relative residual {float(rel.max()) * tol:.2e} > tol {tol:.0e})",
+                f"(relative residual {float(rel[wanted].max()) * tol:.2e} > tol {tol:.0e})",
                 RuntimeWarning,
                 stacklevel=3,
             )
             break
-        # lock the leading run of pairs at the filter's precision floor in every item (never all
-        # of the block): pairs only just below the tolerance keep improving, as without locking
-        at_floor = (rel <= _LOCK_BELOW).to(torch.int32)
-        locked = min(int(at_floor.cumprod(1).sum(1).min()), p - 1)
-        if locked < p // 4:
-            locked = 0  # too few to pay for the projection and the concatenations
         cut = torch.minimum(theta[:, -1], upper * 0.99)
+        # lock the wanted pairs at the filter's precision floor in every item; pairs only just
+        # below the tolerance keep improving, as without locking
+        lock = (wanted & (rel <= _LOCK_BELOW)).all(0)
+        n_lock = int(lock.sum())
+        if n_lock and x_l.shape[-1] + n_lock >= p // 4:  # else not worth the projections
+            x_l = torch.cat([x_l, x[..., lock]], 2)
+            theta_l = torch.cat([theta_l, theta[:, lock]], 1)
+            res_l = torch.cat([res_l, res[:, lock]], 1)
+            x, theta = x[..., ~lock], theta[:, ~lock]
+    if x_l.shape[-1]:
+        theta = torch.cat([theta_l, theta], 1)
+        order = theta.argsort(dim=1)[:, :k_e]
+        x = torch.cat([x_l, x], 2).gather(2, order.unsqueeze(1).expand(b, n, k_e))
+        return theta.gather(1, order), x
     return theta[:, :k_e], x[..., :k_e]
 
 
