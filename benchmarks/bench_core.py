@@ -9,8 +9,10 @@ For each N, on the same machine in one run, median wall time of:
 (e) LMF alone (k_e = 128, η = 10).
 
 The five are timed in turns, ``repeat`` rounds, so a slow phase of a shared machine hits all
-of them alike. Prints one JSON document with the times (ms) and the ratios ``d / (b + c)`` (goal <= 0.6 at
-N = 2000) and ``a / d`` (goal <= 0.25). Correspondences come from the synthetic generator.
+of them alike, on ``pairs`` synthetic pairs per N (seeds N, N + 1, ...: the eigensolver needs
+three rounds on some graphs and four on others). Prints one JSON document with the median
+times (ms) over the pairs and the median over the pairs of each pair's ratios ``d / (b + c)``
+(goal <= 0.6 at N = 2000) and ``a / d`` (goal <= 0.25).
 """
 
 from __future__ import annotations
@@ -63,8 +65,9 @@ def _scipy_laplacian(xs: torch.Tensor) -> sp.csr_matrix:
     return graph_laplacian(xs, dtype=torch.float64).to_scipy(0)
 
 
-def _bench_size(net: LMCNet, n: int, repeat: int, device: str) -> dict:
-    it = sample_pair(n, SyntheticConfig(n_range=(n, n)))
+def _pair_fns(net: LMCNet, seed: int, n: int, device: str) -> dict[str, Callable[[], object]]:
+    """The five timed functions on one synthetic pair of N correspondences."""
+    it = sample_pair(seed, SyntheticConfig(n_range=(n, n)))
     xs = torch.from_numpy(it["xs"])[None].to(device)
     lap_sp = _scipy_laplacian(xs.cpu())
     vals, vecs = laplacian_eigs(xs, 32)
@@ -94,26 +97,44 @@ def _bench_size(net: LMCNet, n: int, repeat: int, device: str) -> dict:
         laplacian_motion_fitting(xs)
         sync()
 
-    t = _time_interleaved(dict(zip("abcde", (a, b, c, d, e), strict=True)), repeat)
+    return dict(zip("abcde", (a, b, c, d, e), strict=True))
+
+
+def _bench_size(net: LMCNet, n: int, repeat: int, device: str, pairs: int) -> dict:
+    # several pairs: the eigensolver needs 3 rounds on some graphs and 4 on others
+    fns = {}
+    for i in range(pairs):
+        for k, fn in _pair_fns(net, n + i, n, device).items():
+            fns[f"{k}{i}"] = fn
+    t = _time_interleaved(fns, repeat)
+
+    def med(k: str) -> float:
+        return statistics.median(t[f"{k}{i}"] for i in range(pairs))
+
+    def ratio(f: Callable[[int], float]) -> float:
+        return round(statistics.median(f(i) for i in range(pairs)), 3)
+
     return {
         "N": n,
+        "pairs": pairs,
         "ms": {
-            "a_laplacian_eigs": round(t["a"], 2),
-            "b_scipy_eigsh": round(t["b"], 2),
-            "c_net_given_eigs": round(t["c"], 2),
-            "d_end_to_end": round(t["d"], 2),
-            "e_lmf": round(t["e"], 2),
+            "a_laplacian_eigs": round(med("a"), 2),
+            "b_scipy_eigsh": round(med("b"), 2),
+            "c_net_given_eigs": round(med("c"), 2),
+            "d_end_to_end": round(med("d"), 2),
+            "e_lmf": round(med("e"), 2),
         },
-        "ratio_d_over_b_plus_c": round(t["d"] / (t["b"] + t["c"]), 3),
-        "ratio_eigs_over_d": round(t["a"] / t["d"], 3),
-        "ratio_a_over_b": round(t["a"] / t["b"], 3),
+        # per pair, then the median over the pairs
+        "ratio_d_over_b_plus_c": ratio(lambda i: t[f"d{i}"] / (t[f"b{i}"] + t[f"c{i}"])),
+        "ratio_eigs_over_d": ratio(lambda i: t[f"a{i}"] / t[f"d{i}"]),
+        "ratio_a_over_b": ratio(lambda i: t[f"a{i}"] / t[f"b{i}"]),
     }
 
 
-def bench(sizes: list[int], repeat: int, device: str) -> dict:
+def bench(sizes: list[int], repeat: int, device: str, pairs: int = 3) -> dict:
     torch.manual_seed(0)
     net = LMCNet().eval().to(device)
-    rows = [_bench_size(net, n, repeat, device) for n in sizes]
+    rows = [_bench_size(net, n, repeat, device, pairs) for n in sizes]
     return {
         "benchmark": "core",
         "device": device if device == "cpu" else torch.cuda.get_device_name(),
@@ -132,9 +153,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 4000, 8000])
     p.add_argument("--repeat", type=int, default=15)
+    p.add_argument("--pairs", type=int, default=3, help="synthetic pairs per N (seeds N, N + 1, ...)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args()
-    print(json.dumps(bench(args.sizes, args.repeat, args.device), indent=2))
+    print(json.dumps(bench(args.sizes, args.repeat, args.device, args.pairs), indent=2))
 
 
 if __name__ == "__main__":

@@ -290,10 +290,13 @@ _RESCALE_EVERY = 4
 _GRAM_MAX_COND = 1e8
 
 
-def _rayleigh_ritz(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _rayleigh_ritz(
+    lap: GraphLaplacian, y: Tensor, with_lx: bool = True
+) -> tuple[Tensor, Tensor, Tensor | None]:
     """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
 
-    Returns ``(θ, X, LX)`` with ``X`` orthonormal. The projection ``Wᵀ yᵀ L y W`` uses the
+    Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``: it is only
+    needed for residuals, and costs an ``N x p x p`` product). The projection ``Wᵀ yᵀ L y W`` uses the
     whitening ``W = D V Λ^{-1/2}`` of ``S = yᵀy``, ``D S D = V Λ Vᵀ`` with ``D`` the inverse
     column norms (two small ``p x p`` eigh, no ``N x p`` factorisation); a block too
     ill-conditioned for it (``cond(D S D) > 1e8``) takes a
@@ -311,12 +314,12 @@ def _rayleigh_ritz(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tens
         h = white.transpose(1, 2) @ (yt @ ly) @ white
         theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
         v = white @ w
-        return theta, y @ v, ly @ v
+        return theta, y @ v, ly @ v if with_lx else None
     q = torch.linalg.qr(y)[0].contiguous()  # LAPACK's Q is column-major: one copy, faster products
     lq = lap.matvec(q)
     h = q.transpose(1, 2) @ lq
     theta, v = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
-    return theta, q @ v, lq @ v
+    return theta, q @ v, lq @ v if with_lx else None
 
 
 def lanczos_upper_bound(
@@ -448,12 +451,18 @@ def _eigs_chebyshev(
         if x_l.shape[-1]:
             # the filter amplifies what is left of the locked (lowest) directions most: remove it
             y = y - x_l @ (x_l.transpose(1, 2) @ y)
-        theta, x, lx = _rayleigh_ritz(lap, y)
-        res = (lx - x * theta.unsqueeze(1)).norm(dim=1)
+        # a filtered random block is never converged (relative residuals ~1e-3): the first
+        # round's residuals are not computed unless it is the only one
+        check = it > 0 or iters == 1
+        theta, x, lx = _rayleigh_ritz(lap, y, with_lx=check)
         if bool((theta[:, -1] > upper).any()):
             # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
             # eigenvector): fall back to the safe Gershgorin bound
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
+        if lx is None:
+            cut = torch.minimum(theta[:, -1], upper * 0.99)
+            continue
+        res = (lx - x * theta.unsqueeze(1)).norm(dim=1)
         # rank of every active pair among all pairs, locked ones included (both are sorted)
         rank = torch.arange(pa, device=dev) + (theta_l.unsqueeze(1) < theta.unsqueeze(2)).sum(2)
         wanted = rank < k_e
