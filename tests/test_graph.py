@@ -231,6 +231,7 @@ def test_laplacian_matrix_stores_its_diagonal_and_matches_scipy():
     assert crow[-1] == cols.numel()
     dense = lap.to_dense()
     torch.testing.assert_close(torch.from_numpy(lap.to_scipy(1).toarray()), dense[1, :200, :200])
+    torch.testing.assert_close(torch.from_numpy(lap.to_scipy(0).toarray()), dense[0])
     x = torch.randn(2, 300, 3, dtype=torch.float64)
     torch.testing.assert_close(lap.matvec(x), dense @ x)
 

@@ -184,6 +184,40 @@ def test_tune_threshold_picks_the_best_validation_f1():
     assert best == 0.95 and f1["0.95"] == 1.0 and f1["0.5"] == pytest.approx(2 * 0.5 / 1.5)
 
 
+def test_tune_threshold_scores_pairs_as_the_evaluation_does():
+    # one convention with lmc_kornia.evaluate: padding and unlabelled matches are ignored, and a
+    # pair without inliers scores F1 = 1 when nothing is kept (0 before the two were unified)
+    import numpy as np
+
+    from lmc_kornia.metrics import prf
+    from lmc_kornia.module import LMCLightningModule
+    from lmc_kornia.train import tune_threshold
+
+    module = LMCLightningModule(model={"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4})
+    probs = torch.tensor([[0.97, 0.6, 0.9, 0.1, 0.99, 0.99], [0.6, 0.6, 0.1, 0.1, 0.5, 0.5]])
+    batch = {
+        "xs": torch.zeros(2, 6, 4),
+        "mask": torch.tensor([[True] * 4 + [False] * 2, [True] * 6]),
+        "labels": torch.tensor([[1.0, 1, -1, 0, 1, 1], [-1.0, -1, -1, -1, 0, -1]]),
+    }
+    module.forward = lambda b: torch.logit(probs)  # type: ignore[method-assign]
+    grid = (0.5, 0.7, 0.95)
+    best, f1 = tune_threshold(module, [batch], grid=grid)
+    for t in grid:
+        expected = [
+            prf(probs[i].numpy()[m] > t, batch["labels"][i].numpy()[m])[2]
+            for i, m in enumerate(batch["mask"].numpy())
+        ]
+        assert f1[str(t)] == pytest.approx(np.mean(expected))
+    # first pair (rows 0-3): 0.5 keeps 2 tp + 1 fp, 0.7 keeps 1 tp + 1 fp, 0.95 keeps 1 tp;
+    # second pair (no inliers): 0.5 keeps two outliers (F1 0), 0.7 and 0.95 keep nothing (F1 1).
+    # The old convention scored the second pair 0 at every threshold and picked 0.5.
+    assert f1["0.5"] == pytest.approx((0.8 + 0.0) / 2)
+    assert f1["0.7"] == pytest.approx((0.5 + 1.0) / 2)
+    assert f1["0.95"] == pytest.approx((2 / 3 + 1.0) / 2)
+    assert best == 0.95
+
+
 class _Record(L.Callback):
     def __init__(self) -> None:
         self.losses: list[float] = []

@@ -69,7 +69,7 @@ from tqdm import tqdm
 from lmc_kornia.data.geometry import centred_intrinsics, epipolar_labels, normalize_matches
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.matching import detect, match_attributes, putatives, read_gray
-from lmc_kornia.metrics import pose_auc, pose_error_deg, pose_map
+from lmc_kornia.metrics import pose_auc, pose_error_deg, pose_map, prf
 from lmc_kornia.refiner import LMCRefiner
 
 log = logging.getLogger(__name__)
@@ -527,19 +527,6 @@ PRUNERS: dict[str, Pruner | None] = {
 
 
 # ----------------------------------------------------------------------------- metrics
-def prf(kept: np.ndarray, labels: np.ndarray) -> tuple[float, float, float]:
-    """Precision, recall, F1 of ``kept`` against labels in {+1, −1, 0} (0 ignored).
-
-    A pruner that keeps nothing has precision 0 (and so F1 0) unless there is nothing to keep.
-    """
-    scored = labels != 0
-    k, pos = kept[scored], labels[scored] > 0
-    tp = float((k & pos).sum())
-    p = tp / float(k.sum()) if k.sum() else float(pos.sum() == 0)
-    r = tp / float(pos.sum()) if pos.sum() else 1.0
-    return p, r, (2 * p * r / (p + r) if p + r > 0 else 0.0)
-
-
 def _pose_error(rec: Record, kept: np.ndarray, cfg: DictConfig, t_est: list[float]) -> float:
     cal = calibrated(rec)
     assert cal is not None

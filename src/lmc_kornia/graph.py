@@ -195,13 +195,19 @@ class GraphLaplacian:
         """Item ``i`` as a ``scipy.sparse.csr_matrix`` over its real rows only (float64)."""
         import scipy.sparse as sp
 
-        b, n = self.shape
-        m = self.matrix.to(torch.float64).cpu()
-        full = sp.csr_matrix(
-            (m.values().numpy(), m.col_indices().numpy(), m.crow_indices().numpy()), shape=(b * n, b * n)
+        _, n = self.shape
+        crow = self.matrix.crow_indices().cpu()
+        lo, hi = int(crow[i * n]), int(crow[(i + 1) * n])  # item i's block: rows [i n, (i + 1) n)
+        block = sp.csr_matrix(
+            (
+                self.matrix.values()[lo:hi].to(torch.float64).cpu().numpy(),
+                (self.matrix.col_indices()[lo:hi].cpu() - i * n).numpy(),
+                (crow[i * n : (i + 1) * n + 1] - lo).numpy(),
+            ),
+            shape=(n, n),
         )
-        rows = i * n + np.flatnonzero(self.mask[i].cpu().numpy())
-        return full[rows][:, rows].tocsr()
+        rows = np.flatnonzero(self.mask[i].cpu().numpy())
+        return block if len(rows) == n else block[rows][:, rows].tocsr()
 
     def upper_bound(self, rows: Tensor | None = None) -> Tensor:
         """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`.

@@ -6,6 +6,8 @@
   over the sorted errors, as SuperGlue and glue-factory report it).
 - ``mAP@τ`` (OANet/LMCNet tables): the mean of the accuracies ``P(err < s)`` for
   ``s = 5, 10, ..., τ``; reported under its own name since it is not the AUC.
+- :func:`prf`: precision, recall and F1 of a kept set against per-match labels (the
+  evaluation's and the training's threshold tuning's one convention).
 """
 
 from __future__ import annotations
@@ -126,3 +128,17 @@ class PoseAUC(Metric):
         for t, v in zip(self.thresholds, pose_map(errs, self.thresholds), strict=True):
             out[f"map@{t:g}"] = torch.tensor(v)
         return out
+
+
+def prf(kept: np.ndarray, labels: np.ndarray) -> tuple[float, float, float]:
+    """Precision, recall, F1 of ``kept`` against labels in {+1, −1, 0} (0 ignored).
+
+    ``kept``: :math:`(N,)` bool; ``labels``: :math:`(N,)`. A pruner that keeps nothing has
+    precision 0 (and so F1 0) unless there is nothing to keep; without inliers recall is 1.
+    """
+    scored = labels != 0
+    k, pos = kept[scored], labels[scored] > 0
+    tp = float((k & pos).sum())
+    p = tp / float(k.sum()) if k.sum() else float(pos.sum() == 0)
+    r = tp / float(pos.sum()) if pos.sum() else 1.0
+    return p, r, (2 * p * r / (p + r) if p + r > 0 else 0.0)

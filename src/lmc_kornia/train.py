@@ -35,6 +35,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from lmc_kornia.metrics import prf
 from lmc_kornia.module import LMCLightningModule
 from lmc_kornia.refiner import LMCRefiner
 
@@ -81,7 +82,11 @@ def tune_threshold(
     module: LMCLightningModule, loader: Any, grid: Any = THRESHOLD_GRID
 ) -> tuple[float, dict[str, float]]:
     """The inlier threshold on ``sigmoid(logit)`` with the best mean per-pair F1 on ``loader``
-    (the validation pairs: model selection, never the test pairs). Returns it and F1 per threshold."""
+    (the validation pairs: model selection, never the test pairs). Returns it and F1 per threshold.
+
+    F1 as :func:`lmc_kornia.metrics.prf` (the evaluation's convention): unlabelled matches are
+    ignored, and a pair without inliers scores 1 when nothing is kept.
+    """
     module.eval()
     scores: dict[float, list[float]] = {float(t): [] for t in grid}
     device = next(module.parameters()).device
@@ -90,13 +95,11 @@ def tune_threshold(
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
             probs = torch.sigmoid(module(batch).clamp(-10, 10))
             for i in range(probs.shape[0]):
-                m = batch["mask"][i] & (batch["labels"][i] != 0)
-                pos = batch["labels"][i][m] > 0
+                real = batch["mask"][i].cpu().numpy()
+                labels = batch["labels"][i].cpu().numpy()[real]
+                prob = probs[i].cpu().numpy()[real]
                 for t in scores:
-                    kept = probs[i][m] > t
-                    tp = float((kept & pos).sum())
-                    p, r = tp / max(float(kept.sum()), 1.0), tp / max(float(pos.sum()), 1.0)
-                    scores[t].append(2 * p * r / (p + r) if p + r > 0 else 0.0)
+                    scores[t].append(prf(prob > t, labels)[2])
     mean = {str(t): float(sum(v) / max(len(v), 1)) for t, v in scores.items()}
     best = max(scores, key=lambda t: mean[str(t)])
     return best, mean
