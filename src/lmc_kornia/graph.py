@@ -447,9 +447,9 @@ def _eigs_chebyshev(
     # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
     cut = upper * _FIRST_CUT
     iters = max(1, max_iter)
-    # the locked pairs (eigenvectors, eigenvalues, residuals); x, theta: the active block
+    # the locked pairs (eigenvectors, eigenvalues); x, theta: the active block
     x_l = torch.zeros(b, n, 0, dtype=dtype, device=dev)
-    theta_l = res_l = torch.zeros(b, 0, dtype=dtype, device=dev)
+    theta_l = torch.zeros(b, 0, dtype=dtype, device=dev)
     for it in range(iters):
         pa = x.shape[-1]
         y = _chebyshev_filter(lap, rows, x.to(fd).reshape(b * n, pa), degree, cut, upper)
@@ -491,7 +491,6 @@ def _eigs_chebyshev(
         if n_lock and x_l.shape[-1] + n_lock >= p // 4:  # else not worth the projections
             x_l = torch.cat([x_l, x[..., lock]], 2)
             theta_l = torch.cat([theta_l, theta[:, lock]], 1)
-            res_l = torch.cat([res_l, res[:, lock]], 1)
             x, theta = x[..., ~lock], theta[:, ~lock]
     if x_l.shape[-1]:
         theta = torch.cat([theta_l, theta], 1)

@@ -80,19 +80,20 @@ def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) ->
     """``weight · IN(x) + bias`` per channel, for an unmasked :math:`(B, C, N)`, ``N > 1``.
 
     The same numbers as ``F.instance_norm(x, weight=weight, bias=bias, eps=eps)`` up to rounding,
-    about 3x faster on CPU: the statistics are two plain reductions over the contiguous last
-    axis (the mean, then the norm of ``x − mean``: the two-pass variance, no cancellation) and
-    the map is one eval-mode ``batch_norm`` pass with them as its "running" statistics. Torch's
-    own instance norm runs a training-mode batch norm on a ``(1, B C, N)`` view, whose Welford
-    statistics took 3/4 of its ~240 µs at ``(1, 128, 2000)``; it was a fifth of the network's time.
-    With gradients required it is ``F.instance_norm`` (batch norm has no gradient for its
-    running statistics).
+    faster on CPU: the statistics are two plain reductions over the contiguous last axis (the
+    mean, then the norm of ``x − mean``: the two-pass variance, no cancellation) and the map is
+    one eval-mode ``batch_norm`` pass with them as its "running" statistics. Torch's own
+    instance norm runs a training-mode batch norm on a ``(1, B C, N)`` view, whose Welford
+    statistics are slow on CPU: 240 µs against 70 µs at ``(1, 128, 2000)`` in isolation, and
+    the eval forward of LMCNet (about 50 instance norms) 5-7 % faster. With gradients required,
+    and off the CPU (not measured there: cuDNN's fused norm may well be faster), it is
+    ``F.instance_norm`` (batch norm has no gradient for its running statistics).
 
     Args:
         x: :math:`(B, C, N)`; weight, bias: :math:`(C,)`.
     """
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
-        # batch_norm does not differentiate through its running statistics: the autograd path
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)
+    if needs_grad or x.device.type != "cpu":
         return F.instance_norm(x, weight=weight, bias=bias, eps=eps)
     b, c, n = x.shape
     mean = x.sum(-1) / n
