@@ -302,11 +302,11 @@ def _rayleigh_ritz(
     """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
 
     Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``: it is only
-    needed for residuals, and costs an ``N x p x p`` product). The projection ``Wᵀ yᵀ L y W`` uses the
-    whitening ``W = D V Λ^{-1/2}`` of ``S = yᵀy``, ``D S D = V Λ Vᵀ`` with ``D`` the inverse
-    column norms (two small ``p x p`` eigh, no ``N x p`` factorisation); a block too
-    ill-conditioned for it (``cond(D S D) > 1e8``) takes a
-    Householder QR first. A filtered block has ``cond(y)`` in the hundreds, so the QR is rare.
+    needed for residuals, and costs an ``N x p x p`` product). The projection ``Wᵀ yᵀ L y W``
+    uses the whitening ``W = D V Λ^{-1/2}`` of ``S = yᵀy``, ``D S D = V Λ Vᵀ`` with ``D`` the
+    inverse column norms (two small ``p x p`` eigh, no ``N x p`` factorisation); a block too
+    ill-conditioned for it (``cond(D S D) > 1e8``) takes a Householder QR first. That happens
+    when p is large next to N: every step at N = 500, k_e = 128, none at N = 2000, k_e = 32.
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
@@ -465,8 +465,8 @@ def _eigs_chebyshev(
             # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
             # eigenvector): fall back to the safe Gershgorin bound
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
+        cut = torch.minimum(theta[:, -1], upper * 0.99)  # the next filter's, if there is one
         if lx is None:
-            cut = torch.minimum(theta[:, -1], upper * 0.99)
             continue
         res = (lx - x * theta.unsqueeze(1)).norm(dim=1)
         # rank of every active pair among all pairs, locked ones included (both are sorted)
@@ -483,7 +483,6 @@ def _eigs_chebyshev(
                 stacklevel=3,
             )
             break
-        cut = torch.minimum(theta[:, -1], upper * 0.99)
         # lock the wanted pairs at the filter's precision floor in every item; pairs only just
         # below the tolerance keep improving, as without locking
         lock = (wanted & (rel <= _LOCK_BELOW)).all(0)
