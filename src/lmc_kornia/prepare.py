@@ -21,7 +21,8 @@ Features are OpenCV SIFT (``num_features`` 2000, ``contrast_threshold`` 1e-5, as
 reference; ``detector=kornia_sift`` for kornia's) matched by plain nearest neighbour (kornia
 ``match_nn``, no ratio test, as the reference), with the LMCNet-F features of
 :mod:`lmc_kornia.features`. The cache (:mod:`lmc_kornia.data.cache`) is resumable: pairs
-already written are skipped, an interrupted run loses nothing and leaves no half-written pair.
+already written are skipped, a run interrupted between pairs loses nothing and leaves no
+half-written pair (see the cache module for a kill during a write).
 ``workers`` processes compute pairs in parallel; the main process writes them in order.
 Eigenpairs are computed on the fly by the model unless ``cache_eigs={k_e: 128}`` (any
 :func:`lmc_kornia.graph.laplacian_eigs` arguments) stores them with each pair.

@@ -15,8 +15,10 @@ under ``/pairs/<name>`` with
 Coordinates are normalised by ``K^{-1}`` where K is stored, by the image size otherwise
 (``detrac``, ``davis``, ``warps_dynamic``).
 
-A pair is written under a temporary name and renamed when complete, so an interrupted run
-leaves no half-written pair; a later run skips the pairs already there.
+A pair is written under a temporary name, renamed when complete and flushed, so a run that is
+interrupted (Ctrl-C) or killed while computing leaves no half-written pair; a later run skips
+the pairs already there. A kill during the few milliseconds of a write itself can leave the
+file unreadable: HDF5 files appended in place are not crash-safe.
 """
 
 from __future__ import annotations
