@@ -18,7 +18,7 @@ from hydra.core.global_hydra import GlobalHydra
 from lmc_kornia.data import PreparedDataModule, PreparedPairs
 from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import read_detrac_xml
-from lmc_kornia.prepare import prepare
+from lmc_kornia.prepare import Terminated, _sigterm_raises, prepare
 
 from .test_train import CONF, run_steps
 
@@ -127,6 +127,81 @@ def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
     assert partial < 5
     result = prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=out))
     assert result["skipped"] == partial and result["written"] == 5 - partial
+    a, b = _contents(ref), _contents(out)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def _pair(n):
+    return {
+        "pixels": np.arange(4 * n, dtype=np.float32).reshape(n, 4),
+        "labels": np.ones(n),
+        "image_feats": np.zeros((n, 134)),
+        "geom_feats": np.zeros((n, 2)),
+        "hw0": np.array([10, 10]),
+        "hw1": np.array([10, 10]),
+    }
+
+
+class _TermMidway(dict):
+    """A pair whose write gets a SIGTERM after its first dataset."""
+
+    def items(self):
+        for i, kv in enumerate(super().items()):
+            if i == 1:
+                os.kill(os.getpid(), signal.SIGTERM)
+            yield kv
+
+
+def test_sigterm_during_a_write_leaves_a_readable_cache_without_the_pair(tmp_path):
+    path = tmp_path / "c.h5"
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Terminated), _sigterm_raises(), open_cache(path, "detrac") as f:
+        write_pair(f, "a", _pair(3))
+        write_pair(f, "b", _TermMidway(_pair(5)))
+        pytest.fail("SIGTERM did not stop the write")  # pragma: no cover
+    assert signal.getsignal(signal.SIGTERM) is before  # the previous handling is back
+    with h5py.File(path, "r") as f:  # closed cleanly: readable, the cut pair only partial
+        assert sorted(f["pairs"]) == ["a", "b.partial"]
+        assert list(f["pairs"]["b.partial"]) == ["pixels"]
+    with open_cache(path, "detrac") as f:  # the next run drops it
+        assert sorted(f["pairs"]) == ["a"]
+    ds = PreparedPairs(path)
+    assert len(ds) == 1 and np.array_equal(ds[0]["pixels"], _pair(3)["pixels"])
+
+
+@pytest.mark.realdata
+def test_terminated_run_exits_143_and_a_restart_gives_the_same_file(data_dir, tmp_path):
+    common = [
+        "source=pairs",
+        f"pairs_file={data_dir / 'nerf_fox_a' / 'pairs_with_gt.txt'}",
+        "max_pairs=3",
+        "progress=false",
+        f"hydra.run.dir={tmp_path / 'h'}",
+    ]
+    ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
+    prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=ref))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lmc_kornia.prepare", *common, f"output={out}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        # SIGTERM as soon as the first pair's write makes the file grow (during or just after
+        # it): by more than the few kB of its creation, a pair's arrays are ~1 MB
+        deadline, size = time.time() + 120, 0
+        while time.time() < deadline and proc.poll() is None:
+            now = out.stat().st_size if out.exists() else 0
+            size = size or now
+            if size and now > size + 10_000:
+                break
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        proc.kill()
+        proc.wait()
+    result = prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=out))
+    assert result["skipped"] + result["written"] == 3 and result["written"] >= 2
     a, b = _contents(ref), _contents(out)
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 

@@ -276,7 +276,9 @@ def test_killed_run_resumes_at_the_same_global_step(tmp_path):
     )
     last = run_dir / "checkpoints" / "last.ckpt"
     try:
-        deadline = time.time() + 240
+        # ~45 s on an idle 2-core machine; the margin is for a loaded one (it ran out at 240 s
+        # once, with two other CPU-bound processes on the same two cores)
+        deadline = time.time() + 600
         while time.time() < deadline:
             if proc.poll() is not None:
                 pytest.fail("training exited early:\n" + (tmp_path / "run.log").read_text()[-3000:])
@@ -290,7 +292,7 @@ def test_killed_run_resumes_at_the_same_global_step(tmp_path):
                 pass
             time.sleep(0.5)
         else:
-            pytest.fail("no checkpoint with 8 steps within 240 s")
+            pytest.fail("no checkpoint with 8 steps within 600 s")
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()

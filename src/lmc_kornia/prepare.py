@@ -21,8 +21,9 @@ Features are OpenCV SIFT (``num_features`` 2000, ``contrast_threshold`` 1e-5, as
 reference; ``detector=kornia_sift`` for kornia's) matched by plain nearest neighbour (kornia
 ``match_nn``, no ratio test, as the reference), with the LMCNet-F features of
 :mod:`lmc_kornia.features`. The cache (:mod:`lmc_kornia.data.cache`) is resumable: pairs
-already written are skipped, a run interrupted between pairs loses nothing and leaves no
-half-written pair (see the cache module for a kill during a write).
+already written are skipped; a run interrupted (Ctrl-C) or terminated (SIGTERM: ``kill``,
+``timeout``, a scheduler's preemption) at any moment, or killed (SIGKILL) between pairs, loses
+nothing and leaves no half-written pair (see the cache module for a SIGKILL during a write).
 ``workers`` processes compute pairs in parallel; the main process writes them in order.
 Eigenpairs are computed on the fly by the model unless ``cache_eigs={k_e: 128}`` (any
 :func:`lmc_kornia.graph.laplacian_eigs` arguments) stores them with each pair.
@@ -38,9 +39,13 @@ Examples::
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import logging
 import multiprocessing as mp
+import signal
+import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -69,6 +74,53 @@ from lmc_kornia.matching import DETECTORS, detect_and_match, read_gray
 log = logging.getLogger(__name__)
 
 SOURCES = ("detrac", "pairs", "warps", "davis", "oanet_raw")
+
+
+class Terminated(BaseException):
+    """Raised in the main thread by SIGTERM while :func:`prepare` writes its cache.
+
+    A ``BaseException``, as ``KeyboardInterrupt``: library code that catches ``Exception``
+    must not swallow it.
+    """
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """SIGTERM (``kill``, ``timeout``, a scheduler's preemption) raised as :class:`Terminated`.
+
+    Python's default action on SIGTERM ends the process at once, in the middle of an HDF5 write
+    if it comes during one, and an HDF5 file appended in place can then be left unreadable, every
+    pair in it lost. As an exception it unwinds like Ctrl-C: a pair being written stays a
+    ``.partial`` group, dropped on the next open, and the file is closed consistently. A second
+    SIGTERM during that unwinding is ignored. Only in the main thread (the only one that can
+    set signal handlers); elsewhere SIGTERM keeps its previous handling.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _TERMINATED.set()
+        raise Terminated(f"terminated by signal {signum}")
+
+    _TERMINATED.clear()
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# set by the SIGTERM handler: prepare checks it after every pair, should some code in between
+# have caught the exception anyway
+_TERMINATED = threading.Event()
+
+
+def _write(f: Any, name: str, data: dict[str, np.ndarray]) -> None:
+    write_pair(f, name, data)
+    if _TERMINATED.is_set():
+        raise Terminated("terminated by SIGTERM")
 
 
 def detrac_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
@@ -378,7 +430,7 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
     }
     # raw OANet pairs carry K, R, t exactly like a pairs file: one cache kind, read by data=pairs
     source = {"warps": f"warps_{cfg.warp_mode}", "oanet_raw": "pairs"}.get(cfg.source, cfg.source)
-    with open_cache(cfg.output, source) as f:
+    with _sigterm_raises(), open_cache(cfg.output, source) as f:
         done = set(f["pairs"])
         todo = [j for j in jobs if j["name"] not in done]
         skipped = len(jobs) - len(todo)
@@ -387,12 +439,12 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
         if cfg.workers > 0 and len(todo) > 1:
             with mp.get_context("spawn").Pool(cfg.workers) as pool:
                 for name, data in pool.imap(_compute_star, args):
-                    write_pair(f, name, data)
+                    _write(f, name, data)
                     bar.update()
         else:
             for a in args:
                 name, data = compute(*a)
-                write_pair(f, name, data)
+                _write(f, name, data)
                 bar.update()
         bar.close()
     log.info("prepared %d pairs into %s (%d already there)", len(todo), cfg.output, skipped)
@@ -401,8 +453,12 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="prepare")
 def main(cfg: DictConfig) -> None:
-    """Hydra entry point."""
-    prepare(cfg)
+    """Hydra entry point; exits with status 143 (128 + SIGTERM) when terminated, the cache intact."""
+    try:
+        prepare(cfg)
+    except Terminated:
+        log.warning("terminated: %s holds every pair completed so far; the same command resumes", cfg.output)
+        sys.exit(128 + signal.SIGTERM)
 
 
 if __name__ == "__main__":

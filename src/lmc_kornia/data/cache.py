@@ -17,8 +17,10 @@ Coordinates are normalised by ``K^{-1}`` where K is stored, by the image size ot
 
 A pair is written under a temporary name, renamed when complete and flushed, so a run that is
 interrupted (Ctrl-C) or killed while computing leaves no half-written pair; a later run skips
-the pairs already there. A kill during the few milliseconds of a write itself can leave the
-file unreadable: HDF5 files appended in place are not crash-safe.
+the pairs already there. ``prepare`` turns SIGTERM into an exception too, so a terminated run
+closes the file cleanly even in the middle of a write. A SIGKILL (or a crash of the machine)
+during the few milliseconds of a write itself can leave the file unreadable: HDF5 files
+appended in place are not crash-safe.
 """
 
 from __future__ import annotations
