@@ -112,8 +112,8 @@ def _sigterm_raises() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-# set by the SIGTERM handler: prepare checks it after every pair, should some code in between
-# have caught the exception anyway
+# set by the SIGTERM handler: prepare checks it after every pair, should the exception have been
+# lost (raised inside a finaliser, e.g. of an h5py object being collected, Python only prints it)
 _TERMINATED = threading.Event()
 
 
@@ -447,6 +447,8 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
                 _write(f, name, data)
                 bar.update()
         bar.close()
+        if _TERMINATED.is_set():  # a SIGTERM whose exception some finaliser swallowed
+            raise Terminated("terminated by SIGTERM")
     log.info("prepared %d pairs into %s (%d already there)", len(todo), cfg.output, skipped)
     return {"written": len(todo), "skipped": skipped}
 
