@@ -6,13 +6,16 @@ For each N, on the same machine in one run, median wall time of:
 (b) scipy ``eigsh(which='SA')`` on the same Laplacian (the reference's way; graph excluded);
 (c) LMCNet forward with given eigenpairs (eval, no grad);
 (d) end to end: graph + eigenpairs + network;
-(e) LMF alone (k_e = 128, η = 10).
+(e) LMF alone (k_e = 128, η = 10);
+
+and the two parts of (a): (a1) the graph (kNN + Laplacian, :func:`graph_laplacian`), which the
+network's LC-Layers need too, and (a2) the eigen-solve on it (:func:`laplacian_eigenpairs`).
 
 The five are timed in turns, ``repeat`` rounds, so a slow phase of a shared machine hits all
 of them alike, on ``pairs`` synthetic pairs per N (seeds N, N + 1, ...: the eigensolver needs
 three rounds on some graphs and four on others). Prints one JSON document with the median
 times (ms) over the pairs and the median over the pairs of each pair's ratios ``d / (b + c)``
-(goal <= 0.6 at N = 2000) and ``a / d`` (goal <= 0.25).
+(goal <= 0.6 at N = 2000) and ``a / d`` (goal <= 0.25), and ``a2 / d``.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from scipy.sparse.linalg import eigsh  # noqa: E402
 
 from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting  # noqa: E402
 from lmc_kornia.data import SyntheticConfig, sample_pair  # noqa: E402
-from lmc_kornia.graph import graph_laplacian  # noqa: E402
+from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs  # noqa: E402
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -70,6 +73,7 @@ def _pair_fns(net: LMCNet, seed: int, n: int, device: str) -> dict[str, Callable
     it = sample_pair(seed, SyntheticConfig(n_range=(n, n)))
     xs = torch.from_numpy(it["xs"])[None].to(device)
     lap_sp = _scipy_laplacian(xs.cpu())
+    lap = graph_laplacian(xs, dtype=torch.float64)
     vals, vecs = laplacian_eigs(xs, 32)
 
     def sync() -> None:
@@ -78,6 +82,14 @@ def _pair_fns(net: LMCNet, seed: int, n: int, device: str) -> dict[str, Callable
 
     def a() -> None:
         laplacian_eigs(xs, 32)
+        sync()
+
+    def a1() -> None:
+        graph_laplacian(xs, dtype=torch.float64)
+        sync()
+
+    def a2() -> None:
+        laplacian_eigenpairs(lap, 32)
         sync()
 
     def b() -> None:
@@ -97,7 +109,7 @@ def _pair_fns(net: LMCNet, seed: int, n: int, device: str) -> dict[str, Callable
         laplacian_motion_fitting(xs)
         sync()
 
-    return dict(zip("abcde", (a, b, c, d, e), strict=True))
+    return {"a": a, "a1": a1, "a2": a2, "b": b, "c": c, "d": d, "e": e}
 
 
 def _bench_size(net: LMCNet, n: int, repeat: int, device: str, pairs: int) -> dict:
@@ -105,11 +117,11 @@ def _bench_size(net: LMCNet, n: int, repeat: int, device: str, pairs: int) -> di
     fns = {}
     for i in range(pairs):
         for k, fn in _pair_fns(net, n + i, n, device).items():
-            fns[f"{k}{i}"] = fn
+            fns[f"{k}:{i}"] = fn
     t = _time_interleaved(fns, repeat)
 
     def med(k: str) -> float:
-        return statistics.median(t[f"{k}{i}"] for i in range(pairs))
+        return statistics.median(t[f"{k}:{i}"] for i in range(pairs))
 
     def ratio(f: Callable[[int], float]) -> float:
         return round(statistics.median(f(i) for i in range(pairs)), 3)
@@ -119,15 +131,18 @@ def _bench_size(net: LMCNet, n: int, repeat: int, device: str, pairs: int) -> di
         "pairs": pairs,
         "ms": {
             "a_laplacian_eigs": round(med("a"), 2),
+            "a1_graph": round(med("a1"), 2),
+            "a2_eigen_solve": round(med("a2"), 2),
             "b_scipy_eigsh": round(med("b"), 2),
             "c_net_given_eigs": round(med("c"), 2),
             "d_end_to_end": round(med("d"), 2),
             "e_lmf": round(med("e"), 2),
         },
         # per pair, then the median over the pairs
-        "ratio_d_over_b_plus_c": ratio(lambda i: t[f"d{i}"] / (t[f"b{i}"] + t[f"c{i}"])),
-        "ratio_eigs_over_d": ratio(lambda i: t[f"a{i}"] / t[f"d{i}"]),
-        "ratio_a_over_b": ratio(lambda i: t[f"a{i}"] / t[f"b{i}"]),
+        "ratio_d_over_b_plus_c": ratio(lambda i: t[f"d:{i}"] / (t[f"b:{i}"] + t[f"c:{i}"])),
+        "ratio_eigs_over_d": ratio(lambda i: t[f"a:{i}"] / t[f"d:{i}"]),
+        "ratio_solve_over_d": ratio(lambda i: t[f"a2:{i}"] / t[f"d:{i}"]),
+        "ratio_a_over_b": ratio(lambda i: t[f"a:{i}"] / t[f"b:{i}"]),
     }
 
 
