@@ -16,6 +16,9 @@ of them alike, on ``pairs`` synthetic pairs per N (seeds N, N + 1, ...: the eige
 three rounds on some graphs and four on others). Prints one JSON document with the median
 times (ms) over the pairs and the median over the pairs of each pair's ratios ``d / (b + c)``
 (goal <= 0.6 at N = 2000) and ``a / d`` (goal <= 0.25), and ``a2 / d``.
+
+The process first calls :func:`lmc_kornia.tune_malloc`, as the package's command-line tools do
+(``--default-malloc``: not; the JSON says which), so all five run with the same allocator.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ import scipy.sparse as sp  # noqa: E402
 import torch  # noqa: E402
 from scipy.sparse.linalg import eigsh  # noqa: E402
 
-from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting  # noqa: E402
+from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting, tune_malloc  # noqa: E402
 from lmc_kornia.data import SyntheticConfig, sample_pair  # noqa: E402
 from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs  # noqa: E402
 
@@ -146,7 +149,7 @@ def _bench_size(net: LMCNet, n: int, repeat: int, device: str, pairs: int) -> di
     }
 
 
-def bench(sizes: list[int], repeat: int, device: str, pairs: int = 3) -> dict:
+def bench(sizes: list[int], repeat: int, device: str, pairs: int = 3, malloc_tuned: bool = False) -> dict:
     torch.manual_seed(0)
     net = LMCNet().eval().to(device)
     rows = [_bench_size(net, n, repeat, device, pairs) for n in sizes]
@@ -159,6 +162,7 @@ def bench(sizes: list[int], repeat: int, device: str, pairs: int = 3) -> dict:
         "torch": torch.__version__,
         "numpy": np.__version__,
         "repeat": repeat,
+        "malloc_tuned": malloc_tuned,
         "results": rows,
         "goals_at_2000": "d <= 0.6 (b + c); a <= 0.25 d",
     }
@@ -170,8 +174,14 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=15)
     p.add_argument("--pairs", type=int, default=3, help="synthetic pairs per N (seeds N, N + 1, ...)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument(
+        "--default-malloc",
+        action="store_true",
+        help="leave glibc's malloc as it is (default: lmc_kornia.tune_malloc(), as the CLIs do)",
+    )
     args = p.parse_args()
-    print(json.dumps(bench(args.sizes, args.repeat, args.device, args.pairs), indent=2))
+    tuned = False if args.default_malloc else tune_malloc()
+    print(json.dumps(bench(args.sizes, args.repeat, args.device, args.pairs, tuned), indent=2))
 
 
 if __name__ == "__main__":

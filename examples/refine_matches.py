@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from lmc_kornia import LMCRefiner  # noqa: E402
+from lmc_kornia import LMCRefiner, tune_malloc  # noqa: E402
 from lmc_kornia.data.geometry import normalize_matches  # noqa: E402
 from lmc_kornia.evaluate import estimate_pose  # noqa: E402
 from lmc_kornia.matching import read_gray  # noqa: E402
@@ -122,6 +122,7 @@ def main() -> int:
     p.add_argument("--long-side", type=int, default=960)
     p.add_argument("--out", type=Path, default=Path("refined_matches.png"))
     args = p.parse_args()
+    tune_malloc()  # CPU: glibc keeps freed memory (fewer page faults), see the README's Speed section
 
     pair = read_pair(args.data, args.pair)
     im0, im1, k0, k1 = read_gray(pair["img0"]), read_gray(pair["img1"]), pair["K0"], pair["K1"]

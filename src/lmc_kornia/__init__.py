@@ -4,6 +4,7 @@ from lmc_kornia.graph import knn_graph, laplacian_eigs, spectral_smooth
 from lmc_kornia.lmf import LaplacianMotionFitting, laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.runtime import tune_malloc
 
 __version__ = "0.1.0"
 
@@ -15,4 +16,5 @@ __all__ = [
     "laplacian_eigs",
     "laplacian_motion_fitting",
     "spectral_smooth",
+    "tune_malloc",
 ]

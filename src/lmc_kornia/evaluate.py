@@ -71,6 +71,7 @@ from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.matching import detect, match_attributes, putatives, read_gray
 from lmc_kornia.metrics import pose_auc, pose_error_deg, pose_map, prf
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.runtime import tune_malloc
 
 log = logging.getLogger(__name__)
 
@@ -885,6 +886,7 @@ def _json_default(v: Any) -> Any:
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-eval``)."""
+    tune_malloc()
     evaluate(cfg)
 
 

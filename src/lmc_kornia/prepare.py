@@ -70,6 +70,7 @@ from lmc_kornia.data.warps import (
 )
 from lmc_kornia.graph import laplacian_eigs
 from lmc_kornia.matching import DETECTORS, detect_and_match, read_gray
+from lmc_kornia.runtime import tune_malloc
 
 log = logging.getLogger(__name__)
 
@@ -456,6 +457,7 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
 @hydra.main(version_base="1.3", config_path="conf", config_name="prepare")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point; exits with status 143 (128 + SIGTERM) when terminated, the cache intact."""
+    tune_malloc()
     try:
         prepare(cfg)
     except Terminated:

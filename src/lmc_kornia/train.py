@@ -38,6 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 from lmc_kornia.metrics import prf
 from lmc_kornia.module import LMCLightningModule
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.runtime import tune_malloc
 
 log = logging.getLogger(__name__)
 
@@ -206,6 +207,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-train``)."""
+    tune_malloc()
     run(cfg)
 
 

@@ -1,0 +1,80 @@
+"""Process settings that make LMCNet faster on a CPU: glibc's malloc trimming (:func:`tune_malloc`).
+
+PyTorch has no caching allocator on the CPU: every tensor is a ``malloc`` and every freed one a
+``free``. glibc hands the free memory at the top of its heap back to the system as soon as more
+than ``M_TRIM_THRESHOLD`` of it is free, a threshold it sets itself to twice the largest
+buffer freed so far: a few MB in an LMCNet process, where one forward pass at N = 2000 frees
+dozens of 1-2 MB tensors. The next forward pays for that memory again in page faults (the
+kernel maps and zeroes every 4 kB page on first touch). Measured on this project's 2-core VM:
+one eval ``IN → BN → ReLU → Conv`` unit at ``(1, 128, 2000)`` took 1040 µs with 468 page faults
+per call, 437 µs with none after :func:`tune_malloc`; the whole pipeline gains 5-8 % (end to
+end) and LMF 13 % in the VM's fast phases, more in its slow ones, where a page fault costs more.
+
+No library does this for torch on the CPU (jemalloc or tcmalloc preloaded with ``LD_PRELOAD``
+are the usual alternative; ``GLIBC_TUNABLES`` set before Python starts does the same as this).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import sys
+
+log = logging.getLogger(__name__)
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+# glibc refuses mmap thresholds above HEAP_MAX_SIZE / 2: 32 MiB on 64-bit systems
+_MMAP_MAX_MIB = 32
+_USER_SETTINGS = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_")
+
+
+def tune_malloc(trim_threshold_mib: int = 128, mmap_threshold_mib: int = 32) -> bool:
+    """Keep freed heap memory in this process instead of giving it back after every op (glibc).
+
+    Calls glibc's ``mallopt``: buffers below ``mmap_threshold_mib`` come from the heap (glibc's
+    own upper limit for its adaptive threshold, fixed from the start), and free memory at the
+    top of the heap is returned to the system only beyond ``trim_threshold_mib``. The process
+    then keeps up to that much more resident memory. Affects the whole process (and processes
+    forked from it later), so the package never calls it on import; ``python -m
+    lmc_kornia.train|evaluate|prepare`` and ``benchmarks/bench_core.py`` do. Call it once, early,
+    in a CPU inference process.
+
+    Args:
+        trim_threshold_mib: free memory kept at the top of the heap, MiB (>= 1).
+        mmap_threshold_mib: allocations at least this large are mapped separately, MiB (1-32).
+
+    Returns:
+        True if applied; False where it does nothing: not Linux, no glibc (e.g. musl), or the
+        user has chosen already (``GLIBC_TUNABLES`` with ``glibc.malloc``, or a ``MALLOC_*_``
+        variable). With another allocator preloaded (``LD_PRELOAD``) it configures glibc's
+        unused one: harmless.
+
+    Raises:
+        ValueError: a threshold out of range.
+    """
+    if trim_threshold_mib < 1:
+        raise ValueError(f"trim_threshold_mib must be >= 1, got {trim_threshold_mib}")
+    if not 1 <= mmap_threshold_mib <= _MMAP_MAX_MIB:
+        raise ValueError(
+            f"mmap_threshold_mib must be in [1, {_MMAP_MAX_MIB}] (glibc's limit), got {mmap_threshold_mib}"
+        )
+    if not sys.platform.startswith("linux"):
+        return False
+    if "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "") or any(
+        os.environ.get(k) for k in _USER_SETTINGS
+    ):
+        log.debug("tune_malloc: the environment sets the allocator already; left as it is")
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version  # noqa: B018 (present in glibc only)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold_mib << 20) == 1
+    return mallopt(_M_TRIM_THRESHOLD, trim_threshold_mib << 20) == 1 and ok

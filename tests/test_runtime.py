@@ -1,0 +1,58 @@
+"""lmc_kornia.tune_malloc: glibc keeps freed memory, so fresh tensors stop costing page faults."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+from lmc_kornia import tune_malloc
+
+_PROBE = """
+import json, resource, sys, torch
+from lmc_kornia import tune_malloc
+from lmc_kornia.layers import NormActConv
+
+unit = NormActConv(128, 128, 1e-3).eval()
+x = torch.randn(1, 128, 2000)
+
+def faults_per_call():
+    with torch.no_grad():
+        for _ in range(5):
+            unit(x, None)
+        f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(50):
+            unit(x, None)
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 50
+
+before = faults_per_call()
+applied = tune_malloc()
+print(json.dumps({"before": before, "applied": applied, "after": faults_per_call()}))
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc only")
+def test_tune_malloc_removes_the_page_faults_of_fresh_tensors():
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES" and not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["applied"] is True
+    # an IN -> BN -> ReLU -> Conv unit frees three 1 MB buffers per call: by default glibc hands
+    # them back and the next call faults them in again (~470 faults per call on this machine)
+    assert r["after"] <= 0.1 * r["before"] + 2, r
+
+
+def test_tune_malloc_leaves_the_users_settings_and_checks_its_arguments(monkeypatch):
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.top_pad=1048576")
+    assert tune_malloc() is False
+    monkeypatch.delenv("GLIBC_TUNABLES")
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1000000")
+    assert tune_malloc() is False
+    with pytest.raises(ValueError, match="trim_threshold_mib must be >= 1"):
+        tune_malloc(trim_threshold_mib=0)
+    with pytest.raises(ValueError, match=r"mmap_threshold_mib must be in \[1, 32\]"):
+        tune_malloc(mmap_threshold_mib=64)
