@@ -10,8 +10,9 @@ one eval ``IN → BN → ReLU → Conv`` unit at ``(1, 128, 2000)`` took 1040 µ
 per call, 437 µs with none after :func:`tune_malloc`; the whole pipeline gains 5-8 % (end to
 end) and LMF 13 % in the VM's fast phases, more in its slow ones, where a page fault costs more.
 
-No library does this for torch on the CPU (jemalloc or tcmalloc preloaded with ``LD_PRELOAD``
-are the usual alternative; ``GLIBC_TUNABLES`` set before Python starts does the same as this).
+Written here since torch exposes no setting of its CPU allocator; the usual alternatives are
+jemalloc or tcmalloc preloaded with ``LD_PRELOAD``, or ``GLIBC_TUNABLES`` set before Python
+starts (the equivalent of this, for a whole shell session).
 """
 
 from __future__ import annotations
