@@ -45,7 +45,7 @@ from scipy.sparse.linalg import eigsh  # noqa: E402
 
 from lmc_kornia import LMCNet, laplacian_eigs, laplacian_motion_fitting, tune_malloc  # noqa: E402
 from lmc_kornia.data import SyntheticConfig, sample_pair  # noqa: E402
-from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs  # noqa: E402
+from lmc_kornia.graph import KNN_BACKEND, graph_laplacian, laplacian_eigenpairs  # noqa: E402
 
 warnings.filterwarnings("ignore", category=UserWarning)
 
@@ -163,6 +163,7 @@ def bench(sizes: list[int], repeat: int, device: str, pairs: int = 3, malloc_tun
         "numpy": np.__version__,
         "repeat": repeat,
         "malloc_tuned": malloc_tuned,
+        "knn_backend": KNN_BACKEND if device == "cpu" else "torch",
         "results": rows,
         "goals_at_2000": "d <= 0.6 (b + c); a <= 0.25 d",
     }

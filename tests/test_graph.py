@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -78,9 +80,16 @@ def test_knn_includes_self_and_ignores_padding():
     assert not valid[1, 12:].any()
 
 
-def test_kdtree_and_brute_force_neighbours_agree(monkeypatch):
+@pytest.mark.parametrize("backend", ["scipy", "pykdtree"])
+def test_kdtree_and_brute_force_neighbours_agree(monkeypatch, backend):
     import lmc_kornia.graph as g
 
+    if backend == "pykdtree":
+        pytest.importorskip("pykdtree", reason="the optional fast extra")
+        before = os.environ.get("OMP_WAIT_POLICY")
+        g._pykdtree()  # loads its OpenMP runtime with a passive wait policy, then restores the variable
+        assert os.environ.get("OMP_WAIT_POLICY") == before
+    monkeypatch.setattr(g, "KNN_BACKEND", backend)
     xs = torch.rand(2, 600, 4, dtype=torch.float64)
     mask = torch.ones(2, 600, dtype=torch.bool)
     mask[0, 500:] = False

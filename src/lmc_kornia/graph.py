@@ -33,9 +33,12 @@ faster. ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import os
 import warnings
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -51,6 +54,8 @@ _KDTREE_MIN_N = 256
 # one thread: torch's OpenMP workers spin-wait for a while after each op, and a second kd-tree
 # thread competing with them on a 2-core machine made the query slower, not faster
 _KDTREE_WORKERS = 1
+#: the CPU kNN's k-d tree: "pykdtree" when it is installed (the ``fast`` extra), else "scipy"
+KNN_BACKEND = "pykdtree" if importlib.util.find_spec("pykdtree") is not None else "scipy"
 # the first filter damps [0.1 λ_max, λ_max]: the wanted end of a kNN-graph spectrum lies far below
 _FIRST_CUT = 0.1
 # extra block columns beyond k_e: a wider gap to the cut speeds convergence up
@@ -103,13 +108,11 @@ def knn_graph(xs: Tensor, knn: int = 8, mask: Tensor | None = None) -> tuple[Ten
 
 
 def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact kNN on the CPU with scipy's k-d tree (float64 distances), item by item.
+    """Exact kNN on the CPU with a k-d tree (:data:`KNN_BACKEND`; float64 distances), item by item.
 
     For N in the thousands it is several times faster than the brute-force ``cdist`` + ``topk``
     that the CUDA path uses, and returns the same neighbours (ties aside).
     """
-    from scipy.spatial import cKDTree
-
     b, n, _ = x.shape
     idx = torch.arange(n)[None, :, None].expand(b, n, k).clone()
     dist2 = torch.zeros(b, n, k, dtype=torch.float64)
@@ -121,14 +124,50 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         kk = min(k, len(rows))
         if kk == 0:
             continue
-        d, j = cKDTree(xn[i, rows]).query(xn[i, rows], k=kk, workers=_KDTREE_WORKERS)
-        d, j = d.reshape(len(rows), kk), j.reshape(len(rows), kk)
+        d, j = _kdtree_query(np.ascontiguousarray(xn[i, rows]), kk)
         # an item without padding takes plain slices: scattered writes are slow
         r = slice(0, n) if len(rows) == n else torch.from_numpy(rows)
         idx[i, r, :kk] = torch.from_numpy(j if len(rows) == n else rows[j])
         dist2[i, r, :kk] = torch.from_numpy(d**2)
         valid[i, r, :kk] = True
     return idx, dist2.to(x.dtype), valid
+
+
+@functools.cache
+def _pykdtree() -> Any:
+    """pykdtree's ``KDTree``, its OpenMP runtime loaded with ``OMP_WAIT_POLICY=PASSIVE``.
+
+    pykdtree ships its own libgomp, which reads the variable once, when it is loaded: passive,
+    its threads sleep after a query instead of spinning on the cores torch's next op needs
+    (spinning, they made the network after the kNN 5 % slower). A policy the user has set is
+    kept. torch's own OpenMP runtime, loaded before, is not affected.
+    """
+    saved = os.environ.get("OMP_WAIT_POLICY")
+    if saved is None:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        from pykdtree.kdtree import KDTree
+    finally:
+        if saved is None:
+            del os.environ["OMP_WAIT_POLICY"]
+    return KDTree
+
+
+def _kdtree_query(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest points of every point of ``pts`` :math:`(n, D)`, itself included.
+
+    Returns distances (float64) and indices (int64), :math:`(n, k)`, nearest first. With the
+    optional ``pykdtree`` (``pip install lmc_kornia[fast]``) the query runs on OpenMP threads,
+    ~3x faster than scipy's ``cKDTree`` at N = 2000 on 2 cores, with the same neighbours.
+    """
+    if KNN_BACKEND == "pykdtree":
+        d, j = _pykdtree()(pts).query(pts, k=k)
+    else:
+        from scipy.spatial import cKDTree
+
+        d, j = cKDTree(pts).query(pts, k=k, workers=_KDTREE_WORKERS)
+    n = len(pts)
+    return np.asarray(d, dtype=np.float64).reshape(n, k), np.asarray(j, dtype=np.int64).reshape(n, k)
 
 
 def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
