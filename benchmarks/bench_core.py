@@ -39,7 +39,6 @@ import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy.sparse as sp  # noqa: E402
 import torch  # noqa: E402
 from scipy.sparse.linalg import eigsh  # noqa: E402
 
@@ -67,16 +66,12 @@ def _time_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict
     return {k: 1000 * statistics.median(v) for k, v in times.items()}
 
 
-def _scipy_laplacian(xs: torch.Tensor) -> sp.csr_matrix:
-    return graph_laplacian(xs, dtype=torch.float64).to_scipy(0)
-
-
 def _pair_fns(net: LMCNet, seed: int, n: int, device: str) -> dict[str, Callable[[], object]]:
     """The five timed functions on one synthetic pair of N correspondences."""
     it = sample_pair(seed, SyntheticConfig(n_range=(n, n)))
     xs = torch.from_numpy(it["xs"])[None].to(device)
-    lap_sp = _scipy_laplacian(xs.cpu())
     lap = graph_laplacian(xs, dtype=torch.float64)
+    lap_sp = lap.to_scipy(0)  # the same Laplacian for (b), on the CPU
     vals, vecs = laplacian_eigs(xs, 32)
 
     def sync() -> None:

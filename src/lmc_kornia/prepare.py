@@ -118,10 +118,14 @@ def _sigterm_raises() -> Iterator[None]:
 _TERMINATED = threading.Event()
 
 
-def _write(f: Any, name: str, data: dict[str, np.ndarray]) -> None:
-    write_pair(f, name, data)
+def _raise_if_terminated() -> None:
     if _TERMINATED.is_set():
         raise Terminated("terminated by SIGTERM")
+
+
+def _write(f: Any, name: str, data: dict[str, np.ndarray]) -> None:
+    write_pair(f, name, data)
+    _raise_if_terminated()
 
 
 def detrac_jobs(cfg: DictConfig) -> Iterator[dict[str, Any]]:
@@ -448,8 +452,7 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
                 _write(f, name, data)
                 bar.update()
         bar.close()
-        if _TERMINATED.is_set():  # a SIGTERM whose exception some finaliser swallowed
-            raise Terminated("terminated by SIGTERM")
+        _raise_if_terminated()  # a SIGTERM after the last pair whose exception a finaliser swallowed
     log.info("prepared %d pairs into %s (%d already there)", len(todo), cfg.output, skipped)
     return {"written": len(todo), "skipped": skipped}
 
