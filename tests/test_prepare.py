@@ -86,23 +86,39 @@ def test_pairs_file_second_run_is_a_no_op_and_data_pairs_reads_it(data_dir, tmp_
     assert dm.normalization == "intrinsics" and next(iter(dm.train_dataloader()))["has_pose"].all()
 
 
-@pytest.mark.realdata
-def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
-    common = [
-        "source=pairs",
-        f"pairs_file={data_dir / 'nerf_fox_a' / 'pairs_with_gt.txt'}",
-        "max_pairs=5",
-        "progress=false",
-        f"hydra.run.dir={tmp_path / 'h'}",
-    ]
+def _start_prepare(data_dir, tmp_path, max_pairs, **popen):
+    """A reference cache of ``max_pairs`` nerf_fox_a pairs prepared in-process, and the same
+    preparation into ``out.h5`` started as ``python -m lmc_kornia.prepare``.
+
+    Returns ``(process, reference path, output path, overrides)`` (``_cfg(**overrides)``
+    prepares the same pairs in-process).
+    """
+    overrides = {
+        "source": "pairs",
+        "pairs_file": str(data_dir / "nerf_fox_a" / "pairs_with_gt.txt"),
+        "max_pairs": str(max_pairs),
+        "progress": "false",
+    }
     ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
-    prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=ref))
+    prepare(_cfg(**overrides, output=ref))
+    args = [f"{k}={v}" for k, v in overrides.items()] + [f"hydra.run.dir={tmp_path / 'h'}", f"output={out}"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "lmc_kornia.prepare", *common, f"output={out}"],
+        [sys.executable, "-m", "lmc_kornia.prepare", *args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        start_new_session=True,
+        **popen,
     )
+    return proc, ref, out, overrides
+
+
+def _assert_same_cache(a_path, b_path):
+    a, b = _contents(a_path), _contents(b_path)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.realdata
+def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
+    proc, ref, out, overrides = _start_prepare(data_dir, tmp_path, 5, start_new_session=True)
     try:
         # stop it mid-run, between pairs: once a pair beyond the first has been written and the
         # file has stopped growing for 0.2 s (the next pair is being computed). A kill inside a
@@ -125,10 +141,9 @@ def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
     with h5py.File(out, "r") as f:
         partial = len([n for n in f["pairs"] if not n.endswith(".partial")])
     assert partial < 5
-    result = prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=out))
+    result = prepare(_cfg(**overrides, output=out))
     assert result["skipped"] == partial and result["written"] == 5 - partial
-    a, b = _contents(ref), _contents(out)
-    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    _assert_same_cache(ref, out)
 
 
 def _pair(n):
@@ -171,20 +186,7 @@ def test_sigterm_during_a_write_leaves_a_readable_cache_without_the_pair(tmp_pat
 
 @pytest.mark.realdata
 def test_terminated_run_exits_143_and_a_restart_gives_the_same_file(data_dir, tmp_path):
-    common = [
-        "source=pairs",
-        f"pairs_file={data_dir / 'nerf_fox_a' / 'pairs_with_gt.txt'}",
-        "max_pairs=3",
-        "progress=false",
-        f"hydra.run.dir={tmp_path / 'h'}",
-    ]
-    ref, out = tmp_path / "ref.h5", tmp_path / "out.h5"
-    prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=ref))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "lmc_kornia.prepare", *common, f"output={out}"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc, ref, out, overrides = _start_prepare(data_dir, tmp_path, 3)
     try:
         # SIGTERM as soon as the first pair's write makes the file grow (during or just after
         # it): by more than the few kB of its creation, a pair's arrays are ~1 MB
@@ -200,10 +202,9 @@ def test_terminated_run_exits_143_and_a_restart_gives_the_same_file(data_dir, tm
     finally:
         proc.kill()
         proc.wait()
-    result = prepare(_cfg(**dict(c.split("=", 1) for c in common if not c.startswith("hydra")), output=out))
+    result = prepare(_cfg(**overrides, output=out))
     assert result["skipped"] + result["written"] == 3 and result["written"] >= 2
-    a, b = _contents(ref), _contents(out)
-    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    _assert_same_cache(ref, out)
 
 
 def test_cache_errors_name_file_and_key_and_overwrite_nothing(tmp_path):
