@@ -124,7 +124,7 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
         kk = min(k, len(rows))
         if kk == 0:
             continue
-        d, j = _kdtree_query(np.ascontiguousarray(xn[i, rows]), kk)
+        d, j = _kdtree_query(xn[i, rows], kk)  # a fancy index: a contiguous copy
         # an item without padding takes plain slices: scattered writes are slow
         r = slice(0, n) if len(rows) == n else torch.from_numpy(rows)
         idx[i, r, :kk] = torch.from_numpy(j if len(rows) == n else rows[j])
