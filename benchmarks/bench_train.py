@@ -26,6 +26,7 @@ Prints one JSON document (ratios measured in one run). Example::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -71,11 +72,13 @@ def breakdown(n: int, repeat: int, peak: float) -> dict:
     from lmc_kornia.graph import laplacian_eigs
     from lmc_kornia.model import LMCNet
     from lmc_kornia.training.losses import balanced_bce, geometric_loss
+    from lmc_kornia.training.module import _fused_if_supported
 
     torch.manual_seed(0)
     stream = SyntheticStream(SyntheticConfig(n_range=(n, n)))
     net = LMCNet().train()
-    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    # the optimizer the training module builds (fused Adam where torch has the kernel)
+    opt = _fused_if_supported(functools.partial(torch.optim.Adam, lr=1e-3), list(net.parameters()))
     state: dict = {}
     j = [0]
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
+import time
 from importlib import resources
 from pathlib import Path
 
@@ -145,16 +148,30 @@ class RecordBatches(L.Callback):
 
 
 class KillAt(L.Callback):
-    """Sends this process ``signal`` when training reaches ``step`` (at the start of that batch)."""
+    """Sends this process ``signal`` when training reaches ``step`` (at the start of that batch);
+    ``group``: to its whole process group (DataLoader workers included), as a scheduler does;
+    ``linger``: seconds the batch then goes on (a real step is long enough for what the signal
+    did elsewhere, e.g. a worker's death, to reach the main process mid-batch)."""
 
-    def __init__(self, step: int, signal: int = int(signal.SIGKILL)) -> None:
-        self.step, self.signal = step, signal
+    def __init__(
+        self, step: int, signal: int = int(signal.SIGKILL), group: bool = False, linger: float = 0.0
+    ) -> None:
+        self.step, self.signal, self.group, self.linger = step, signal, group, linger
         self.sent = False
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step == self.step and not self.sent:
             self.sent = True
-            os.kill(os.getpid(), self.signal)
+            if self.group:
+                # from another process, as a scheduler's (a DataLoader worker exits quietly on a
+                # SIGTERM from its parent, and dies of one from anyone else)
+                cmd = f"import os; os.killpg({os.getpgid(0)}, {self.signal})"
+                subprocess.run([sys.executable, "-c", cmd], check=False)
+            else:
+                os.kill(os.getpid(), self.signal)
+            end = time.monotonic() + self.linger
+            while time.monotonic() < end:
+                time.sleep(0.05)
 
 
 def read_batches(path: Path) -> dict[int, float]:

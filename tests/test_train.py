@@ -199,10 +199,13 @@ def test_a_few_hundred_steps_lower_loss_and_raise_f1():
 
 def _train_subprocess(run_dir, overrides, tmp_path, timeout=600):
     """``python -m lmc_kornia.train`` in a subprocess (from the repository root, so that the
-    callbacks of tests.helpers can be named in overrides); returns its exit status and output."""
+    callbacks of tests.helpers can be named in overrides); returns its exit status and output.
+    It runs in a session of its own: a signal to its process group reaches only it."""
     cmd = [sys.executable, "-m", "lmc_kornia.train", f"hydra.run.dir={run_dir}", *TINY, *overrides]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
+    res = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env, start_new_session=True
+    )
     return res.returncode, res.stdout[-3000:] + res.stderr[-3000:]
 
 
@@ -262,13 +265,40 @@ def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(tmp_path):
     step = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
     assert step == 6  # the batch running when the signal came was finished, then saved
     rec = _Record()
-    cfg = train_cfg([*TINY, f"ckpt_path={last}", "trainer.max_steps=8", "trainer.val_check_interval=1000"])
+    cfg = train_cfg(
+        [*TINY, f"ckpt_path={last}", "trainer.max_steps=8", "trainer.val_check_interval=1000"],
+        tmp_path / "resumed",
+    )
     from hydra.utils import instantiate
 
     module = LMCLightningModule(model=dict(cfg.model), lmf=None)
     trainer = instantiate(cfg.trainer, callbacks=[rec], logger=False, enable_checkpointing=False)
     trainer.fit(module, datamodule=instantiate(cfg.data), ckpt_path=str(last))
     assert rec.start_step == 6 and trainer.global_step == 8
+
+
+def test_sigterm_to_the_whole_process_group_with_workers_still_exits_143(tmp_path):
+    # a scheduler's pre-emption signals every process of the job, the DataLoader workers too:
+    # they leave it to the main process, which finishes the batch, saves and exits with 143
+    rc, out = _train_subprocess(
+        tmp_path / "run",
+        [
+            "trainer.max_steps=100000",
+            "trainer.val_check_interval=1000",
+            "callbacks.last_checkpoint.every_n_train_steps=0",
+            "data.num_workers=1",
+            "+callbacks.kill._target_=tests.helpers.KillAt",
+            "+callbacks.kill.step=5",
+            f"+callbacks.kill.signal={int(signal.SIGTERM)}",
+            "+callbacks.kill.group=true",
+            "+callbacks.kill.linger=2.0",
+        ],
+        tmp_path,
+    )
+    assert rc == 128 + signal.SIGTERM, out
+    assert "killed by signal" not in out
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 6
 
 
 def test_resuming_from_a_refiner_weight_says_to_use_init_from(tmp_path):

@@ -29,6 +29,7 @@ from lmc_kornia.graph import (
     solver_dtype,
     spectral_smooth,
 )
+from lmc_kornia.model.ops import full_precision
 
 
 def laplacian_motion_fitting(
@@ -86,7 +87,8 @@ def laplacian_motion_fitting(
         }
     xs = masked_fill_rows(xs.detach(), m)
     motion = xs[..., 2:] - xs[..., :2]
-    with torch.no_grad():
+    # full precision also inside a caller's autocast region (sparse products have no 16-bit kernels)
+    with torch.no_grad(), full_precision(xs.device):
         exact = precise or spectral == "solve"
         dtype = solver_dtype(xs.device) if exact else torch.float32
         lap = graph_laplacian(xs, knn, sigma, min_weight, m, laplacian, dtype=dtype)

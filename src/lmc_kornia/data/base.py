@@ -2,11 +2,26 @@
 
 from __future__ import annotations
 
+import signal
+
 import lightning as L
 from torch.utils.data import DataLoader, Dataset
 
 from lmc_kornia.data.collate import pad_collate
 from lmc_kornia.data.stream import ResumableStream
+
+
+def worker_ignores_sigterm(worker_id: int) -> None:
+    """``worker_init_fn`` of every loader: DataLoader workers leave SIGTERM to the main process.
+
+    A scheduler's pre-emption (SLURM's ``scancel``, ``kill -TERM -<pgid>``) signals every process
+    of the job at once. Workers killed by it made the main process raise ``DataLoader worker ...
+    is killed by signal: Terminated`` at whatever line it was on (between the optimizer step and
+    the step counter, say) instead of finishing the batch, writing ``last.ckpt`` and exiting with
+    status 143. Ignoring it, a worker still ends when the main process shuts the loader down or
+    dies (PyTorch's workers watch their parent).
+    """
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 class SplitDataModule(ResumableStream, L.LightningDataModule):
@@ -26,6 +41,7 @@ class SplitDataModule(ResumableStream, L.LightningDataModule):
 
     def _loader(self, ds: Dataset, **kw: object) -> DataLoader:
         kw.setdefault("collate_fn", pad_collate)
+        kw.setdefault("worker_init_fn", worker_ignores_sigterm)
         return DataLoader(
             ds,
             num_workers=self.num_workers,

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.io as sio
 from torch.utils.data import DataLoader, Dataset
 
+from lmc_kornia.data.base import worker_ignores_sigterm
 from lmc_kornia.data.collate import pad_collate
 from lmc_kornia.twoview.geometry import pixels_to_unit
 
@@ -151,6 +152,7 @@ class MismatchDataModule(L.LightningDataModule):
             batch_size=self.batch_size,
             num_workers=self.num_workers,
             collate_fn=pad_collate,
+            worker_init_fn=worker_ignores_sigterm,
         )
 
     test_dataloader = val_dataloader

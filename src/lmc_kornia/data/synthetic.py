@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from lmc_kornia.data.base import worker_ignores_sigterm
 from lmc_kornia.data.collate import pad_collate
 from lmc_kornia.data.stream import Draw, ResumableStream, item_index
 from lmc_kornia.twoview.geometry import correct_matches, essential_from_pose, pixels_to_camera, pixels_to_unit
@@ -435,6 +436,7 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
             num_workers=self.num_workers,
             collate_fn=self._collate,
             persistent_workers=self.num_workers > 0,
+            worker_init_fn=worker_ignores_sigterm,
             **kw,
         )
 

@@ -18,7 +18,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lmc_kornia.graph import GraphLaplacian, filter_gain, solve_smooth
-from lmc_kornia.model.ops import Conv1x1, MaskedBatchNorm, instance_norm, instance_norm_affine, pointwise
+from lmc_kornia.model.ops import (
+    Conv1x1,
+    MaskedBatchNorm,
+    full_precision,
+    instance_norm,
+    instance_norm_affine,
+    pointwise,
+    widen,
+)
 
 ETA_INIT = 10.0
 
@@ -109,7 +117,18 @@ class LCLayer(nn.Module):
     def forward(
         self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor | None, mask: Tensor | None = None
     ) -> Tensor:
-        """``knn_valid`` None: every neighbour slot is real (no padding, N > k)."""
+        """``knn_valid`` None: every neighbour slot is real (no padding, N > k).
+
+        Under autocast the neighbour differences and their MLP run in float32 (differences of
+        nearly equal bfloat16 values would keep little of them; 8 channels, cheap), the 8 → d
+        output projection in the autocast dtype.
+        """
+        with full_precision(x.device):
+            h = self._local(widen(x), knn_idx, knn_valid)
+        return _zero_pad(self.up(h), mask)
+
+    def _local(self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor | None) -> Tensor:
+        """The max-pooled MLP of the neighbour differences, :math:`(B, 8, N)`."""
         w_in = self.mlp_in.weight.flatten(1)
         b_in = self.mlp_in.bias
         bn = self.mlp_bn
@@ -134,10 +153,8 @@ class LCLayer(nn.Module):
         if valid is not None:
             h = h.masked_fill(~valid.reshape(b, 1, k, n), float("-inf"))
             h = h.amax(2)
-            h = torch.where(torch.isfinite(h), h, torch.zeros((), dtype=h.dtype, device=h.device))
-        else:
-            h = h.amax(2)
-        return _zero_pad(self.up(h), mask)
+            return torch.where(torch.isfinite(h), h, torch.zeros((), dtype=h.dtype, device=h.device))
+        return h.amax(2)
 
 
 class Smoother:
@@ -157,19 +174,23 @@ class Smoother:
         self.eigvals, self.eigvecs, self.laplacian = eigvals, eigvecs, laplacian
 
     def __call__(self, x: Tensor, eta: Tensor) -> Tensor:
-        """``R(η) x`` for features :math:`(B, C, N)`."""
-        if self.laplacian is not None:
-            return solve_smooth(x.transpose(1, 2), self.laplacian, eta).transpose(1, 2)
-        assert self.eigvals is not None and self.eigvecs is not None
-        g = filter_gain(self.eigvals, eta)
-        coef = x @ self.eigvecs
-        return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
+        """``R(η) x`` for features :math:`(B, C, N)`; in float32 under autocast (:func:`full_precision`)."""
+        with full_precision(x.device):
+            x = widen(x)
+            if self.laplacian is not None:
+                return solve_smooth(x.transpose(1, 2), self.laplacian, eta).transpose(1, 2)
+            assert self.eigvals is not None and self.eigvecs is not None
+            g = filter_gain(self.eigvals, eta)
+            coef = x @ self.eigvecs
+            return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
 
     def residual(self, x: Tensor, eta: Tensor) -> Tensor:
         """``R(η) x − x`` for features :math:`(B, C, N)` (the input of a CR-Layer's filter)."""
-        if self.laplacian is not None:
-            return self(x, eta) - x  # the solve saves its output for backward: no in-place here
-        return self(x, eta).sub_(x)
+        with full_precision(x.device):
+            x = widen(x)
+            if self.laplacian is not None:
+                return self(x, eta) - x  # the solve saves its output for backward: no in-place here
+            return self(x, eta).sub_(x)
 
 
 class CRLayer(nn.Module):
@@ -237,7 +258,7 @@ class ClusterLayer(nn.Module):
         if mask is not None:
             logits = logits.masked_fill(~mask[:, None, :], float("-inf"))
             items = mask.any(1)
-        s = torch.softmax(logits, dim=2)
+        s = torch.softmax(widen(logits), dim=2)  # float32 under autocast (a sum over N)
         if items is not None and not bool(items.all()):
             # an item without real rows (a 0-match pair) has a softmax over nothing but -inf,
             # NaN, which BatchNorm would spread to the whole batch: it pools nothing instead, and
@@ -246,7 +267,7 @@ class ClusterLayer(nn.Module):
         else:
             items = None
         pooled = self.filter(x @ s.transpose(1, 2), items)
-        s_up = torch.softmax(self.up(x, mask), dim=1)
+        s_up = torch.softmax(widen(self.up(x, mask)), dim=1)
         return _zero_pad(pooled @ s_up, mask)
 
 

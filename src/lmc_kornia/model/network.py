@@ -35,7 +35,7 @@ from lmc_kornia.checks import (
 )
 from lmc_kornia.graph import graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.layers import ContextNorm, LMCBlock, Smoother
-from lmc_kornia.model.ops import Conv1x1, MaskedBatchNorm
+from lmc_kornia.model.ops import Conv1x1, MaskedBatchNorm, full_precision, widen
 
 
 def _cast(f: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -205,7 +205,8 @@ class LMCNet(nn.Module):
         xs = masked_fill_rows(xs, m)
         knn_mask = None if bool(m.all()) else m
         given = c["spectral"] == "eig" and eigvals is not None and eigvecs is not None
-        with torch.no_grad():
+        # the graph and eigenpairs in full precision, also under autocast (bf16-mixed training)
+        with torch.no_grad(), full_precision(xs.device):
             if given:
                 # precomputed eigenpairs: the LC-Layers need only the neighbours, not L
                 knn_idx, _, knn_valid = knn_graph(xs, c["knn"], m)
@@ -226,7 +227,7 @@ class LMCNet(nn.Module):
             smoother = Smoother(laplacian=lap)
         else:
             if eigvals is None or eigvecs is None:
-                with torch.no_grad():
+                with torch.no_grad(), full_precision(xs.device):
                     eigvals, eigvecs = laplacian_eigenpairs(lap, c["k_e"], method=c["eig_method"])
             if eigvecs.shape[:2] != xs.shape[:2] or eigvals.shape != (b, eigvecs.shape[-1]):
                 raise ValueError(
@@ -269,7 +270,8 @@ class LMCNet(nn.Module):
             f = f + self.image_cn(self.image_embed(image_feats.transpose(1, 2)), mask)
         for block in self.blocks:
             f = block(f, knn, smoother if self.conf["use_cr"] else None, mask)
-        return self.predictor(torch.relu(self.predictor_bn(f, mask))).squeeze(1)
+        # float32 logits also under autocast (the losses and thresholds need them)
+        return widen(self.predictor(torch.relu(self.predictor_bn(f, mask))).squeeze(1))
 
     def forward_graph(
         self,

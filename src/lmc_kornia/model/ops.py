@@ -10,9 +10,40 @@ the same numbers as the torch composition it replaces (tests compare them, gradc
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+
+def autocast_enabled(device: torch.device) -> bool:
+    """Whether ``torch.autocast`` is on for ``device``'s type (Lightning's ``bf16-mixed``/``16-mixed``)."""
+    try:
+        return bool(torch.is_autocast_enabled(device.type))
+    except (TypeError, RuntimeError):  # torch < 2.4: no device argument
+        if device.type == "cpu":
+            return bool(torch.is_autocast_cpu_enabled())
+        return device.type == "cuda" and bool(torch.is_autocast_enabled())
+
+
+def full_precision(device: torch.device) -> contextlib.AbstractContextManager:
+    """A context with autocast off on ``device`` (a no-op where it is not on).
+
+    Mixed precision (``bf16-mixed``: bfloat16 GEMMs) is for the network's 1x1 convolutions and
+    norms; what needs float32 runs in this context on float32 inputs (:func:`widen`): the graph
+    and eigenpairs, the CR-Layers' spectral smoothing ``R(η) f − f`` (a difference of nearly
+    equal values), the LC-Layers' neighbour differences, the masked norms, the clustering
+    softmax, and the losses (the weighted 8-point solve).
+    """
+    if not autocast_enabled(device):
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, enabled=False)
+
+
+def widen(x: Tensor) -> Tensor:
+    """``x`` in float32 if it is a 16-bit float (autocast's outputs), else unchanged (float64 stays)."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
 
 
 def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
@@ -111,8 +142,10 @@ def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
     """
     if mask is None and x.shape[-1] > 1:
         return F.instance_norm(x, eps=eps)
-    w = torch.ones_like(x[:, :1]) if mask is None else mask[:, None, :].to(x.dtype)
-    return _MaskedInstanceNorm.apply(x, w, eps)
+    with full_precision(x.device):
+        x = widen(x)
+        w = torch.ones_like(x[:, :1]) if mask is None else mask[:, None, :].to(x.dtype)
+        return _MaskedInstanceNorm.apply(x, w, eps)
 
 
 def _tracing() -> bool:
@@ -171,10 +204,12 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:  # type: ignore[override]
         if mask is None or not self.training or bool(mask.all()):
             return super().forward(x)
-        w = mask[:, None, :].to(x.dtype)
-        weight = self.weight if self.affine else torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
-        bias = self.bias if self.affine else torch.zeros(x.shape[1], dtype=x.dtype, device=x.device)
-        y, mean, var = _MaskedBatchNorm.apply(x, w, weight, bias, self.eps)
+        with full_precision(x.device):
+            x = widen(x)
+            w = mask[:, None, :].to(x.dtype)
+            weight = self.weight if self.affine else torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
+            bias = self.bias if self.affine else torch.zeros(x.shape[1], dtype=x.dtype, device=x.device)
+            y, mean, var = _MaskedBatchNorm.apply(x, w, weight, bias, self.eps)
         if self.track_running_stats and self.running_mean is not None and self.running_var is not None:
             with torch.no_grad():
                 assert self.num_batches_tracked is not None

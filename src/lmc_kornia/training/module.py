@@ -9,6 +9,8 @@ Laplacian Motion Fitting on the same pairs as a reference line.
 
 from __future__ import annotations
 
+import functools
+import logging
 from typing import Any
 
 import lightning as L
@@ -18,7 +20,10 @@ from torch import Tensor
 from lmc_kornia.evaluation.metrics import PairF1, PoseAUC, pose_from_weights
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
+from lmc_kornia.model.ops import full_precision
 from lmc_kornia.training.losses import balanced_bce, geometric_loss
+
+log = logging.getLogger(__name__)
 
 #: thresholds on sigmoid(logit) at which validation scores every pair (the module's own is added)
 THRESHOLD_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
@@ -30,6 +35,35 @@ def step_decay(step: int, start: int, every: int, factor: float, base_lr: float,
         return 1.0
     lr = base_lr * factor ** ((step - start) // every + 1)
     return max(lr, min_lr) / base_lr
+
+
+def _fused_if_supported(factory: Any, params: list[Tensor]) -> torch.optim.Optimizer:
+    """``factory(params)``, with ``fused=True`` for Adam/AdamW where torch has the fused kernel.
+
+    Torch's default CPU Adam loops over the 310 parameter tensors of LMCNet in Python: 11 ms a
+    step on 2 cores against 2 ms fused (the same update up to rounding), 3-4 % of a default
+    training step. Applied when the factory is a ``functools.partial`` of ``torch.optim.Adam`` or
+    ``AdamW`` that names neither ``fused`` nor ``foreach`` (Hydra's ``_partial_: true`` configs)
+    and every parameter is a float32/64 tensor on a device torch has the fused kernel for (CPU
+    from torch 2.4, CUDA, MPS, XPU); otherwise, and if torch refuses, the factory as given.
+    """
+    func = getattr(factory, "func", None)
+    keywords = getattr(factory, "keywords", {}) or {}
+    if func in (torch.optim.Adam, torch.optim.AdamW) and not {"fused", "foreach"} & set(keywords):
+        try:
+            from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
+
+            devices = set(_get_fused_kernels_supported_devices())
+        except ImportError:  # older torch: no such list
+            devices = set()
+        if params and all(
+            p.device.type in devices and p.dtype in (torch.float32, torch.float64) for p in params
+        ):
+            try:
+                return factory(params, fused=True)
+            except (RuntimeError, TypeError, ValueError) as err:  # a torch without fused CPU Adam
+                log.debug("fused %s not available (%s): the default implementation", func.__name__, err)
+    return factory(params)
 
 
 class LMCLightningModule(L.LightningModule):
@@ -93,8 +127,20 @@ class LMCLightningModule(L.LightningModule):
         )
 
     def model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
-        mask, labels = batch["mask"], batch["labels"]
+        if stage != "train":
+            # validation and test score what inference computes: full precision, whatever the
+            # trainer's precision (bf16-mixed autocasts every step)
+            with full_precision(batch["xs"].device):
+                return self._model_step(batch, stage)
+        return self._model_step(batch, stage)
+
+    def _model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
         logits = self(batch)
+        with full_precision(logits.device):  # the losses in float32 (the 8-point solve needs it)
+            return self._losses(batch, logits, stage)
+
+    def _losses(self, batch: dict[str, Tensor], logits: Tensor, stage: str) -> Tensor:
+        mask, labels = batch["mask"], batch["labels"]
         loss_cls = balanced_bce(logits, labels, mask)
         loss = loss_cls
         has_pose = batch["has_pose"]
@@ -202,11 +248,8 @@ class LMCLightningModule(L.LightningModule):
 
     def configure_optimizers(self) -> Any:
         hp = self._hp
-        opt = (
-            self.optimizer_factory(self.parameters())
-            if self.optimizer_factory
-            else torch.optim.Adam(self.parameters(), lr=hp.lr)
-        )
+        factory = self.optimizer_factory or functools.partial(torch.optim.Adam, lr=hp.lr)
+        opt = _fused_if_supported(factory, list(self.parameters()))
 
         def schedule(step: int) -> float:
             return step_decay(step, hp.decay_start, hp.decay_every, hp.decay_factor, hp.lr, hp.min_lr)
