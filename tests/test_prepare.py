@@ -112,7 +112,14 @@ def _start_prepare(data_dir, tmp_path, max_pairs, kill_after=None, **popen):
 
 def _assert_same_cache(a_path, b_path):
     a, b = _contents(a_path), _contents(b_path)
-    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert a.keys() == b.keys(), sorted(set(a) ^ set(b))
+    differ = {}
+    for k in a:
+        if not np.array_equal(a[k], b[k]):
+            same_shape = a[k].shape == b[k].shape and a[k].dtype.kind in "fiu"
+            gap = float(np.abs(a[k].astype(float) - b[k].astype(float)).max()) if same_shape else None
+            differ[k] = (a[k].shape, b[k].shape, gap)
+    assert not differ, differ  # which arrays, their shapes and largest difference
 
 
 @pytest.mark.realdata
