@@ -92,6 +92,22 @@ def run_steps(overrides, out_dir, steps):
     return run(train_cfg([*TINY_FILES, *overrides, *steps_], out_dir))  # overrides may null a TINY group
 
 
+def quiet_trainer(max_steps: int, val_every: int, **kw) -> L.Trainer:
+    """A CPU ``L.Trainer`` of ``max_steps`` steps validating every ``val_every``: no logger,
+    checkpoints, progress bar or sanity validation (``kw``: further Trainer arguments)."""
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        val_check_interval=val_every,
+        check_val_every_n_epoch=None,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        num_sanity_val_steps=0,
+        **kw,
+    )
+
+
 def cache_contents(path) -> dict[str, np.ndarray]:
     """Every array of a prepared cache by ``pair/key``."""
     with h5py.File(path, "r") as f:

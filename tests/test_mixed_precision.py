@@ -18,6 +18,7 @@ from lmc_kornia.model import LMCNet
 from lmc_kornia.model.layers import Smoother
 from lmc_kornia.model.ops import autocast_enabled, full_precision, widen
 from lmc_kornia.training.module import LMCLightningModule, _fused_if_supported
+from tests.helpers import quiet_trainer
 
 bf16 = functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16)
 
@@ -101,18 +102,7 @@ def test_bf16_mixed_training_steps_are_finite():
     module = LMCLightningModule(
         model=dict(channels=16, clusters=8, num_blocks=1, k_e=16), geom_loss_start=0, threshold=0.5
     )
-    trainer = L.Trainer(
-        accelerator="cpu",
-        precision="bf16-mixed",
-        max_steps=6,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        num_sanity_val_steps=0,
-        val_check_interval=6,
-        check_val_every_n_epoch=None,
-        limit_val_batches=1,
-    )
+    trainer = quiet_trainer(6, 6, precision="bf16-mixed", limit_val_batches=1)
     trainer.fit(module, datamodule=dm)
     logged = trainer.callback_metrics
     assert torch.isfinite(logged["train/loss"]) and torch.isfinite(logged["val/loss_geom"])

@@ -18,7 +18,7 @@ from lmc_kornia import LMCRefiner
 from lmc_kornia.data import SyntheticDataModule
 from lmc_kornia.train import run
 from lmc_kornia.training.module import LMCLightningModule, step_decay
-from tests.helpers import CONF, ROOT, TINY, TINY_FILES, tiny_cache, train_cfg
+from tests.helpers import CONF, ROOT, TINY, TINY_FILES, quiet_trainer, tiny_cache, train_cfg
 
 EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 # the shipped weights' recipes: they train on prepared caches
@@ -177,18 +177,7 @@ def test_a_few_hundred_steps_lower_loss_and_raise_f1():
         model=dict(channels=32, clusters=16, num_blocks=2, k_e=16), threshold=0.5, geom_loss_start=10**9
     )
     rec = _Record()
-    trainer = L.Trainer(
-        max_steps=250,
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        limit_val_batches=2,
-        val_check_interval=250,
-        check_val_every_n_epoch=None,
-        num_sanity_val_steps=0,
-        callbacks=[rec],
-    )
+    trainer = quiet_trainer(250, 250, limit_val_batches=2, callbacks=[rec])
     f1_before = trainer.validate(module, datamodule=dm, verbose=False)[0]["val/f1"]
     trainer.fit(module, datamodule=dm)
     f1_after = trainer.validate(module, datamodule=dm, verbose=False)[0]["val/f1"]
