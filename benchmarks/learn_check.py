@@ -27,6 +27,7 @@ from lmc_kornia import LMCRefiner
 from lmc_kornia.data import SyntheticConfig
 from lmc_kornia.data.stream import Draw
 from lmc_kornia.data.synthetic import SyntheticStream
+from lmc_kornia.evaluation.metrics import PairF1
 
 GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 
@@ -36,29 +37,28 @@ def held_out_pairs(n_pairs: int, seed: int) -> list[dict]:
     return [stream[Draw(0, i, 0, seed)] for i in range(n_pairs)]
 
 
-def _f1(pred: torch.Tensor, true: torch.Tensor) -> float:
-    tp = float((pred & true).sum())
-    return 2 * tp / max(float(pred.sum()) + float(true.sum()), 1.0)
-
-
 def score(path: str, pairs: list[dict]) -> dict:
+    """The weight's scores on ``pairs``, F1 by :class:`~lmc_kornia.evaluation.metrics.PairF1`
+    (the validation's and the evaluation's per-pair F1)."""
     refiner = LMCRefiner.from_pretrained(path).eval()
-    f1_grid = np.zeros((len(pairs), len(GRID)))
-    f1_own, aurocs = [], []
-    for i, pair in enumerate(pairs):
+    grid = sorted({*GRID, refiner.threshold})
+    f1 = PairF1(grid)
+    aurocs = []
+    for pair in pairs:
         xs = torch.as_tensor(pair["xs"], dtype=torch.float32)[None]
-        true = torch.as_tensor(pair["labels"]) > 0
+        labels = torch.as_tensor(pair["labels"])[None]
         with torch.inference_mode():
-            prob = torch.sigmoid(refiner.net(xs))[0]
-        f1_grid[i] = [_f1(prob >= t, true) for t in GRID]
-        f1_own.append(_f1(prob >= refiner.threshold, true))
+            prob = torch.sigmoid(refiner.net(xs))
+        f1.update(prob, labels, torch.ones_like(labels, dtype=torch.bool))
+        true = labels[0] > 0
         if 0 < int(true.sum()) < len(true):
-            aurocs.append(float(binary_auroc(prob, true.long())))
-    best = int(f1_grid.mean(0).argmax())
+            aurocs.append(float(binary_auroc(prob[0], true.long())))
+    per_t = f1.compute()["f1"]
+    best = int(per_t.argmax())
     return {
-        "f1_best": round(float(f1_grid.mean(0)[best]), 4),
-        "threshold_best": GRID[best],
-        "f1_at_own_threshold": round(float(np.mean(f1_own)), 4),
+        "f1_best": round(float(per_t[best]), 4),
+        "threshold_best": grid[best],
+        "f1_at_own_threshold": round(float(per_t[grid.index(refiner.threshold)]), 4),
         "auroc": round(float(np.mean(aurocs)), 4),
     }
 
