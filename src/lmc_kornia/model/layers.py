@@ -185,12 +185,12 @@ class Smoother:
             return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
 
     def residual(self, x: Tensor, eta: Tensor) -> Tensor:
-        """``R(η) x − x`` for features :math:`(B, C, N)` (the input of a CR-Layer's filter)."""
-        with full_precision(x.device):
-            x = widen(x)
-            if self.laplacian is not None:
-                return self(x, eta) - x  # the solve saves its output for backward: no in-place here
-            return self(x, eta).sub_(x)
+        """``R(η) x − x`` for features :math:`(B, C, N)` (the input of a CR-Layer's filter), in float32
+        under autocast: ``__call__`` smooths in full precision, the difference is taken of widened values."""
+        x = widen(x)
+        if self.laplacian is not None:
+            return self(x, eta) - x  # the solve saves its output for backward: no in-place here
+        return self(x, eta).sub_(x)
 
 
 class CRLayer(nn.Module):
