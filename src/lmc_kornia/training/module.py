@@ -9,6 +9,7 @@ Laplacian Motion Fitting on the same pairs as a reference line.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 from typing import Any
@@ -42,27 +43,18 @@ def _fused_if_supported(factory: Any, params: list[Tensor]) -> torch.optim.Optim
 
     Torch's default CPU Adam loops over the 310 parameter tensors of LMCNet in Python: 11 ms a
     step on 2 cores against 2 ms fused (the same update up to rounding), 3-4 % of a default
-    training step. Applied when the factory is a ``functools.partial`` of ``torch.optim.Adam`` or
-    ``AdamW`` that names neither ``fused`` nor ``foreach`` (Hydra's ``_partial_: true`` configs)
-    and every parameter is a float32/64 tensor on a device torch has the fused kernel for (CPU
-    from torch 2.4, CUDA, MPS, XPU); otherwise, and if torch refuses, the factory as given.
+    training step. Tried when the factory is a ``functools.partial`` of ``torch.optim.Adam`` or
+    ``AdamW`` that names neither ``fused`` nor ``foreach`` (Hydra's ``_partial_: true`` configs);
+    where torch refuses (a device or dtype without the kernel, e.g. the CPU before torch 2.4),
+    the factory as given.
     """
     func = getattr(factory, "func", None)
     keywords = getattr(factory, "keywords", {}) or {}
-    if func in (torch.optim.Adam, torch.optim.AdamW) and not {"fused", "foreach"} & set(keywords):
+    if params and func in (torch.optim.Adam, torch.optim.AdamW) and not {"fused", "foreach"} & set(keywords):
         try:
-            from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
-
-            devices = set(_get_fused_kernels_supported_devices())
-        except ImportError:  # older torch: no such list
-            devices = set()
-        if params and all(
-            p.device.type in devices and p.dtype in (torch.float32, torch.float64) for p in params
-        ):
-            try:
-                return factory(params, fused=True)
-            except (RuntimeError, TypeError, ValueError) as err:  # a torch without fused CPU Adam
-                log.debug("fused %s not available (%s): the default implementation", func.__name__, err)
+            return factory(params, fused=True)
+        except (RuntimeError, TypeError, ValueError) as err:
+            log.debug("fused %s not available (%s): the default implementation", func.__name__, err)
     return factory(params)
 
 
@@ -127,16 +119,12 @@ class LMCLightningModule(L.LightningModule):
         )
 
     def model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
-        if stage != "train":
-            # validation and test score what inference computes: full precision, whatever the
-            # trainer's precision (bf16-mixed autocasts every step)
-            with full_precision(batch["xs"].device):
-                return self._model_step(batch, stage)
-        return self._model_step(batch, stage)
-
-    def _model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
-        logits = self(batch)
-        with full_precision(logits.device):  # the losses in float32 (the 8-point solve needs it)
+        device = batch["xs"].device
+        # validation and test score what inference computes: full precision, whatever the
+        # trainer's precision (bf16-mixed autocasts every step); training's forward autocasts
+        with full_precision(device) if stage != "train" else contextlib.nullcontext():
+            logits = self(batch)
+        with full_precision(device):  # the losses in float32 (the 8-point solve needs it)
             return self._losses(batch, logits, stage)
 
     def _losses(self, batch: dict[str, Tensor], logits: Tensor, stage: str) -> Tensor:
