@@ -185,9 +185,7 @@ class KillAt(L.Callback):
                 subprocess.run([sys.executable, "-c", cmd], check=False)
             else:
                 os.kill(os.getpid(), self.signal)
-            end = time.monotonic() + self.linger
-            while time.monotonic() < end:
-                time.sleep(0.05)
+            time.sleep(self.linger)  # resumed after the signal handlers (PEP 475)
 
 
 def read_batches(path: Path) -> dict[int, float]:

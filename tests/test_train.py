@@ -236,19 +236,19 @@ def test_killed_run_resumes_from_its_last_step_with_the_same_best_score_and_batc
     assert Path(resumed["best_checkpoint"]).name == Path(full["best_checkpoint"]).name
 
 
+#: a long run that SIGTERMs itself at the start of step 5 (no periodic checkpoint)
+SIGTERM_AT_5 = [
+    "trainer.max_steps=100000",
+    "trainer.val_check_interval=1000",
+    "callbacks.last_checkpoint.every_n_train_steps=0",
+    "+callbacks.kill._target_=tests.helpers.KillAt",
+    "+callbacks.kill.step=5",
+    f"+callbacks.kill.signal={int(signal.SIGTERM)}",
+]
+
+
 def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(tmp_path):
-    rc, out = _train_subprocess(
-        tmp_path / "run",
-        [
-            "trainer.max_steps=100000",
-            "trainer.val_check_interval=1000",
-            "callbacks.last_checkpoint.every_n_train_steps=0",
-            "+callbacks.kill._target_=tests.helpers.KillAt",
-            "+callbacks.kill.step=5",
-            f"+callbacks.kill.signal={int(signal.SIGTERM)}",
-        ],
-        tmp_path,
-    )
+    rc, out = _train_subprocess(tmp_path / "run", SIGTERM_AT_5, tmp_path)
     assert rc == 128 + signal.SIGTERM, out
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
     step = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
@@ -269,21 +269,9 @@ def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(tmp_path):
 def test_sigterm_to_the_whole_process_group_with_workers_still_exits_143(tmp_path):
     # a scheduler's pre-emption signals every process of the job, the DataLoader workers too:
     # they leave it to the main process, which finishes the batch, saves and exits with 143
-    rc, out = _train_subprocess(
-        tmp_path / "run",
-        [
-            "trainer.max_steps=100000",
-            "trainer.val_check_interval=1000",
-            "callbacks.last_checkpoint.every_n_train_steps=0",
-            "data.num_workers=1",
-            "+callbacks.kill._target_=tests.helpers.KillAt",
-            "+callbacks.kill.step=5",
-            f"+callbacks.kill.signal={int(signal.SIGTERM)}",
-            "+callbacks.kill.group=true",
-            "+callbacks.kill.linger=2.0",
-        ],
-        tmp_path,
-    )
+    group = ["data.num_workers=1", "+callbacks.kill.group=true", "+callbacks.kill.linger=2.0"]
+    overrides = [*SIGTERM_AT_5, *group]
+    rc, out = _train_subprocess(tmp_path / "run", overrides, tmp_path)
     assert rc == 128 + signal.SIGTERM, out
     assert "killed by signal" not in out
     last = tmp_path / "run" / "checkpoints" / "last.ckpt"
