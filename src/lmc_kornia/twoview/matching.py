@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from kornia.feature import match_mnn, match_nn, match_snn
+from kornia.feature import match_mnn, match_nn
 from torch import Tensor
 
 from lmc_kornia.model.features import features_for_matches
@@ -42,11 +42,15 @@ def match_attributes(
         }
     # one distance matrix for the three matchers (what kornia computes for float32 on its own)
     dm = torch.cdist(d0, d1)
-    dist, idx = match_nn(d0, d1, dm)
-    # every image-0 keypoint's Lowe ratio (th=1 keeps them all, in image-0 order)
-    ratios, snn_idx = match_snn(d0, d1, th=1.0 + 1e-6, dm=dm)
-    r = np.ones(len(d0))
-    r[snn_idx[:, 0].numpy()] = ratios[:, 0].numpy()
+    _, idx = match_nn(d0, d1, dm)
+    # the two nearest neighbours of every image-0 keypoint by the matrix, their distances taken
+    # exactly: the matrix's GEMM (‖a‖² + ‖b‖² − 2ab) rounds differently from run to run, which
+    # moved stored Lowe ratios by up to 4e-4 between two preparations of the same pair
+    nn2 = dm.topk(2, dim=1, largest=False).indices
+    exact = torch.linalg.vector_norm(d0[:, None] - d1[nn2], dim=-1)
+    second = exact[:, 1]
+    r = torch.where(second > 0, exact[:, 0] / second.clamp_min(torch.finfo(second.dtype).tiny), 1.0).numpy()
+    dist = exact[idx[:, 0], :1]
     _, mnn_idx = match_mnn(d0, d1, dm)
     mutual = np.zeros(len(d0), bool)
     mutual[mnn_idx[:, 0].numpy()] = True
