@@ -261,23 +261,45 @@ def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monk
     torch.testing.assert_close(_projector(u[0]), _projector(dense.eigenvectors[:, :16]), atol=1e-5, rtol=0)
 
 
-def test_rayleigh_ritz_whitening_and_qr_paths_agree():
+def test_rayleigh_ritz_whitening_and_qr_paths_agree(monkeypatch):
     import lmc_kornia.graph.eigensolver as graph
 
     xs = torch.rand(1, 400, 4, dtype=torch.float64)
     lap = graph_laplacian(xs, dtype=torch.float64)
     base = torch.randn(1, 400, 12, dtype=torch.float64)
-    for scale in (1.0, 1e-7):  # the second block has cond(yᵀy) ~ 1e14: the QR path
+    paths: list[str] = []
+
+    def spy(name: str):
+        func = getattr(torch.linalg, name)
+
+        def call(*args, **kwargs):
+            paths.append(name)
+            return func(*args, **kwargs)
+
+        return call
+
+    for name in ("cholesky_ex", "eigh", "qr"):
+        monkeypatch.setattr(torch.linalg, name, spy(name))
+    # cond(yᵀy) ~ 1, ~1e7 and ~1e14: whitening by the Cholesky factor, by the Gram's eigenpairs, a QR
+    expected_paths = (
+        ["cholesky_ex", "eigh"],
+        ["cholesky_ex", "eigh", "eigh"],
+        ["cholesky_ex", "eigh", "qr", "eigh"],
+    )
+    # the Ritz values to ~eps·cond(yᵀy) on the whitened paths (1e-8 at cond ~1e7)
+    for scale, expected_path, atol in zip((1.0, 3e-4, 1e-7), expected_paths, (1e-9, 1e-7, 1e-9)):
         y = base.clone()
         y[..., -1] = y[..., 0] + scale * y[..., -1]
+        paths.clear()
         theta, x, lx = graph._rayleigh_ritz(lap, y)
+        assert paths == expected_path
         torch.testing.assert_close(
             x.transpose(1, 2) @ x, torch.eye(12, dtype=torch.float64)[None], atol=1e-7, rtol=0
         )
         torch.testing.assert_close(lx, lap.matvec(x), atol=1e-10, rtol=0)
         q = torch.linalg.qr(y)[0]
         expected = torch.linalg.eigvalsh(q.transpose(1, 2) @ lap.matvec(q))
-        torch.testing.assert_close(theta, expected, atol=1e-8, rtol=0)
+        torch.testing.assert_close(theta, expected, atol=atol, rtol=0)
 
 
 def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
@@ -292,6 +314,8 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
     cut = upper * torch.tensor([0.99, 0.1], dtype=torch.float64)
     y = graph._chebyshev_filter(lap, lap.rows(), x, 24, cut, upper)
     assert torch.isfinite(y).all()
+    # rescaled as often as the growth requires (every 9 degrees here), however high the degree
+    assert torch.isfinite(graph._chebyshev_filter(lap, lap.rows(), x, 96, cut, upper)).all()
     # each filtered item leans on its low end: its Ritz values are the smallest eigenvalues
     theta, _, _ = graph._rayleigh_ritz(lap, y.reshape(2, 600, 16).double())
     lam = torch.linalg.eigvalsh(lap.to_dense())
@@ -315,11 +339,13 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
 
 
 def test_locked_pairs_give_the_dense_eigenpairs_in_a_batch(monkeypatch):
-    # k_e = 64 at N = 800: the leading pairs reach the filter's floor after two rounds and are
-    # locked, so later rounds filter fewer columns; the result must not notice
+    # k_e = 64 at N = 800 with a first cut at 0.1 λ_max (below the 96th eigenvalue): the leading
+    # pairs reach the filter's floor after two rounds and are locked, so later rounds filter
+    # fewer columns; the result must not notice
     import lmc_kornia.graph.eigensolver as graph
     from lmc_kornia.data import SyntheticConfig, sample_pair
 
+    monkeypatch.setattr(graph, "_FIRST_CUT_PER_COLUMN", 0.0)
     widths = []
     filt = graph._chebyshev_filter
 

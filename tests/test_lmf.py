@@ -37,6 +37,16 @@ def test_residual_is_smoothed_motion_minus_motion():
     assert (precise["inliers"] == out["inliers"]).float().mean() > 0.999
 
 
+def test_paper_setting_matches_dense_eigenpairs():
+    # Algorithm 1 as the paper runs it (k_e = 128, 2000 matches): the default float32 solve at
+    # 1e-4 keeps the residuals of LMF on dense float64 eigenpairs to well below the threshold
+    xs, _ = coherent_motion(2000, 0.5, seed=3)
+    out = laplacian_motion_fitting(xs)
+    ref = laplacian_motion_fitting(xs.double(), eig_method="dense", precise=True)
+    torch.testing.assert_close(out["score"].double(), ref["score"], atol=1e-4, rtol=0)
+    assert (out["inliers"] == ref["inliers"]).float().mean() > 0.9995
+
+
 def test_module_equals_function_and_padding():
     xs, _ = coherent_motion(300, 0.3)
     mod = LaplacianMotionFitting(k_e=32)

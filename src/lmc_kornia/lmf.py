@@ -8,10 +8,10 @@ while an outlier's motion is far from it: its residual ``‖s − m‖`` is larg
 
 Speed: the pruner's decision ``‖s − m‖ < ε`` (ε = 0.025) needs the residuals to far less than
 ε, not the eigenpairs to the network's 1e-6, so by default the k_e = 128 eigenpairs are solved
-in float32 to a relative residual of ``solver_tol`` = 1e-4 with a degree-12 filter: 1.9x faster
-than the float64 solve to 1e-6 at N = 2000 (42 vs 82 ms on 2 CPU cores), with the same inliers
-on six real pairs of 2000 matches (largest residual difference 8e-5; docs/speed.md).
-``precise=True`` solves as the network does (float64 operator, 1e-6).
+in float32 to a relative residual of ``solver_tol`` = 1e-4 with a degree-12 filter: 30 ms at
+N = 2000 on 2 CPU cores (median of 40 real pairs), with the same decisions as LMF on dense
+float64 eigenpairs on all 80,007 of their matches (largest score difference 1.1e-5;
+docs/speed.md). ``precise=True`` solves as the network does (float64 operator, 1e-6).
 """
 
 from __future__ import annotations

@@ -6,15 +6,19 @@ J. Comput. Phys. 2006) on the block-diagonal CSR Laplacian: its cost is linear i
 products with an ``N x p`` block), unlike a dense ``eigh``. What makes it fast: a 10-step
 Lanczos estimate of ``λ_max`` (Gershgorin overestimates it by ~50 %, which would widen the damped
 interval), one fused sparse ``addmm`` per polynomial degree on a CSR matrix with int32 indices
-and its diagonal stored, the filter in float32, a Rayleigh-Ritz step that whitens the block with
-its Gram matrix instead of a QR, and locking of converged pairs. Small graphs (a few hundred
-nodes) take the dense ``torch.linalg.eigh`` path, which is then faster.
+and its diagonal stored, the filter in float32 and rescaled only as often as its growth requires,
+a first round that filters the random block twice at a cut that follows the block's width, a
+Rayleigh-Ritz step that whitens the block with its Gram matrix's Cholesky factor instead of a QR,
+and locking of converged pairs. Small graphs (a few hundred nodes) take the dense
+``torch.linalg.eigh`` path, which is then faster.
 ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as ``method="scipy"`` for
 comparison; see ``benchmarks/`` for the measurements.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import warnings
 from typing import Literal
 
@@ -26,15 +30,23 @@ from lmc_kornia.graph.laplacian import GraphLaplacian, LaplacianKind, _csr, grap
 
 EigMethod = Literal["auto", "chebyshev", "dense", "scipy"]
 
-# the first filter damps [0.1 λ_max, λ_max]: the wanted end of a kNN-graph spectrum lies far below
+# the first filter damps [cut, λ_max], cut = max(0.1, 1.5 p / n) λ_max for a block of p columns
+# on n nodes: the p-th eigenvalue of these kNN graphs lies near (1.5-2) p / n λ_max (e.g. 0.13-0.19
+# λ_max for p = 192 of n = 2000 on real pairs), and a cut below the wanted pairs damps them too:
+# 0.1 λ_max made k_e = 128 at N = 2000 take 3-5 rounds, 1.5 p / n takes 3
 _FIRST_CUT = 0.1
+_FIRST_CUT_PER_COLUMN = 1.5
+_FIRST_CUT_MAX = 0.5
 # extra block columns beyond k_e: a wider gap to the cut speeds convergence up
 _OVERSAMPLE = 0.5
 
-_RESCALE_EVERY = 4
+# the filter's iterates may grow by this factor between two rescalings (float32 holds 3e38)
+_MAX_GROWTH = 1e25
 
-# Rayleigh-Ritz whitens the block with the eigenpairs of its Gram matrix when that is
-# well conditioned: the Ritz vectors are then orthonormal to ~eps·cond(Gram) <= 2e-8
+# Rayleigh-Ritz whitens the block with its Gram matrix when that is well conditioned: by its
+# Cholesky factor when the factor's pivots show cond >= 1 / min(R_ii)² is at most 1e6, else by
+# its eigenpairs when cond <= 1e8 (the Ritz vectors are orthonormal to ~eps·cond(Gram))
+_CHOL_MAX_COND = 1e6
 _GRAM_MAX_COND = 1e8
 
 
@@ -45,10 +57,13 @@ def _rayleigh_ritz(
 
     Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``: it is only
     needed for residuals, and costs an ``N x p x p`` product). The projection ``Wᵀ yᵀ L y W``
-    uses the whitening ``W = D V Λ^{-1/2}`` of ``S = yᵀy``, ``D S D = V Λ Vᵀ`` with ``D`` the
-    inverse column norms (two small ``p x p`` eigh, no ``N x p`` factorisation); a block too
-    ill-conditioned for it (``cond(D S D) > 1e8``) takes a Householder QR first. That happens
-    when p is large next to N: every step at N = 500, k_e = 128, none at N = 2000, k_e = 32.
+    uses a whitening ``W`` of ``S = yᵀy`` (no ``N x p`` factorisation), with ``D`` the inverse
+    column norms and ``S' = D S D``: ``W = D R^{-T}`` from the Cholesky factor ``S' = R Rᵀ``
+    where its pivots show the block well conditioned (``1 / min R_ii² <= 1e6``: every round but
+    the first, from a random block), else ``W = D V Λ^{-1/2}`` from ``S' = V Λ Vᵀ`` where
+    ``cond(S') <= 1e8``. The Cholesky factor costs a fifteenth of that ``eigh`` (0.1 against
+    1.4 ms at p = 192). A block too ill-conditioned for both takes a Householder QR first. That
+    happens when p is large next to N: the first round at N = 400, k_e = 32 in training.
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
@@ -56,7 +71,19 @@ def _rayleigh_ritz(
     # Jacobi scaling first, S' = D S D with unit diagonal: the filter leaves columns of very
     # different norms, and equilibrating them takes cond(S) down to (near) its optimum
     scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
-    gram_vals, gram_vecs = torch.linalg.eigh(gram * scale.unsqueeze(1) * scale.unsqueeze(2))
+    scaled = gram * scale.unsqueeze(1) * scale.unsqueeze(2)
+    chol, info = torch.linalg.cholesky_ex(scaled)
+    pivots = torch.diagonal(chol, dim1=1, dim2=2)
+    # S' = R Rᵀ has a unit diagonal, so cond(S') >= 1 / min(R_ii)²
+    if bool((info == 0).all()) and bool((pivots.amin(1).square() * _CHOL_MAX_COND > 1).all()):
+        # W = D R^{-T}: Wᵀ yᵀ L y W = R^{-1} (D yᵀ L y D) R^{-T}, two triangular solves
+        a = (yt @ ly) * scale.unsqueeze(1) * scale.unsqueeze(2)
+        h = torch.linalg.solve_triangular(chol, a, upper=False)
+        h = torch.linalg.solve_triangular(chol, h.transpose(1, 2), upper=False)
+        theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
+        v = scale.unsqueeze(2) * torch.linalg.solve_triangular(chol.transpose(1, 2), w, upper=True)
+        return theta, y @ v, ly @ v if with_lx else None
+    gram_vals, gram_vecs = torch.linalg.eigh(scaled)
     if bool((gram_vals[:, :1] * _GRAM_MAX_COND > gram_vals[:, -1:]).all()):
         white = scale.unsqueeze(2) * gram_vecs * gram_vals.rsqrt().unsqueeze(1)
         h = white.transpose(1, 2) @ (yt @ ly) @ white
@@ -117,10 +144,12 @@ def _chebyshev_filter(
     ``cosh(m · acosh|t|)`` below it, so the wanted low end is amplified. ``M`` is formed once
     (its diagonal is stored), then every degree is one fused sparse ``addmm``:
     ``y_{j+1} = 2 M y_j − y_{j−1}``. A column grows by up to ``2|t| + 1`` per degree, with
-    ``|t| <= 199`` once the cut nears ``0.99 λ_max`` (as it does for small items), so every
-    ``_RESCALE_EVERY`` degrees both iterates are divided by the 1-norms of the columns of
-    each item: without that a float32 filter of degree 24 overflowed to inf/NaN on real
-    training batches. Per column, not per item, since the columns' growth can differ by more
+    ``|t| <= 199`` once the cut nears ``0.99 λ_max`` (as it does for small items), so before
+    the largest item could have grown by 1e25 both iterates are divided by the 1-norms of the
+    columns of each item: without that a float32 filter of degree 24 overflowed to inf/NaN on
+    real training batches. That is every 9 degrees at ``|t| = 199`` and never within 12 degrees
+    at ``|t| = 1.3`` (LMF's later rounds): each rescaling is a pass over the block, 10 % of LMF
+    when it was every 4 degrees. Per column, not per item, since the columns' growth can differ by more
     than float32's range; 1-norms, not maxima, since torch's column ``amax`` of a row-major
     ``(N, 48)`` block is a slow strided reduction (5x a column sum, 13 % of the filter).
     """
@@ -133,13 +162,16 @@ def _chebyshev_filter(
     shifted = (mat.values() - torch.where(col == rows, c[item], 0.0)) / e[item]
     m = _csr(mat.crow_indices(), col, shifted.to(x.dtype), mat.shape[0])
     y_prev, y = x, m @ x
+    # |T_j(t)| <= (2 max|t| + 1)^j, max|t| = c / e (at λ = 0): rescale before that reaches 1e25
+    growth = 2.0 * max(float((c / e).abs().max()), 1.0) + 1.0
+    every = max(1, int(math.log(_MAX_GROWTH) / math.log(growth)))
     for j in range(2, degree + 1):
         # from the third degree on, y_{j-1}'s buffer is ours: overwrite it (no copy, no allocation)
         if j == 2:
             y_prev, y = y, torch.addmm(y_prev, m, y, beta=-1.0, alpha=2.0)
         else:
             y_prev, y = y, y_prev.addmm_(m, y, beta=-1.0, alpha=2.0)
-        if j % _RESCALE_EVERY == 0:
+        if j % every == 0:
             # the recurrence is linear in (y_j, y_{j-1}): scaling both alike keeps it exact
             yb = y.view(b, n, -1)
             s = yb.abs().sum(1, keepdim=True).clamp_min(torch.finfo(y.dtype).tiny).reciprocal()
@@ -153,6 +185,29 @@ def _chebyshev_filter(
 # better are frozen. Locking at the tolerance itself froze pairs 10x less accurate than those
 # of the last round: the reference logits with on-the-fly eigenpairs then moved by 2e-3
 _LOCK_BELOW = 0.12
+
+
+def _cholesky_qr(y: Tensor) -> Tensor | None:
+    """An orthonormal basis of ``span(y)`` :math:`(B, N, p)` by Cholesky QR, or None if the
+    (Jacobi-scaled) Gram matrix is numerically singular. Orthonormal to ~eps·cond(yᵀy): enough
+    to steer the next filter, not for Ritz vectors."""
+    gram = y.transpose(1, 2) @ y
+    scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
+    chol, info = torch.linalg.cholesky_ex(gram * scale.unsqueeze(1) * scale.unsqueeze(2))
+    if bool((info != 0).any()):
+        return None
+    return torch.linalg.solve_triangular(chol.transpose(1, 2), y * scale.unsqueeze(1), upper=True, left=False)
+
+
+@functools.lru_cache(maxsize=4)
+def _start_block(b: int, n: int, p: int, dtype: torch.dtype, seed: int) -> Tensor:
+    """The seeded random start block :math:`(B, N, p)` (read-only), kept for the next call.
+
+    Drawing it took 1.3 ms of a 2000-match LMF call (k_e = 128); calls of one shape (a
+    matcher's fixed number of matches) draw it once.
+    """
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    return torch.randn(b, n, p, generator=gen, dtype=dtype)
 
 
 def _eigs_chebyshev(
@@ -171,6 +226,10 @@ def _eigs_chebyshev(
     as it is, no longer filtered) when, in every item, it is one of the ``k_e`` wanted pairs
     and its residual is below ``_LOCK_BELOW`` times the tolerance. A last round that only
     fixes a few pairs then filters the rest: e.g. 20-30 of 48 columns at N = 2000, k_e = 32.
+    The first round filters the random start block twice, with a Cholesky QR in between and
+    its cut at ``max(0.1, 1.5 p / n) λ_max``: LMF (k_e = 128, N = 2000) then needs two
+    Rayleigh-Ritz steps instead of three to five, and training batches' eigenpairs (k_e = 32,
+    8 x 200-600) come out more accurate (projector error 9e-8 against 1.1e-6) in less time.
     """
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
@@ -184,10 +243,10 @@ def _eigs_chebyshev(
     gersh = lap.upper_bound(rows)
     upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh) * 1.01
     gersh = gersh * 1.01
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    x = torch.randn(b, n, p, generator=gen, dtype=fd).to(dev) * lap.mask.unsqueeze(-1)
-    # a random block's Ritz values lie mid-spectrum: the first filter damps [0.1 λ_max, λ_max]
-    cut = upper * _FIRST_CUT
+    x = _start_block(b, n, p, fd, seed).to(dev) * lap.mask.unsqueeze(-1)
+    # a random block's Ritz values lie mid-spectrum: the first filter damps [cut, λ_max]
+    rows_per_item = lap.mask.sum(1).clamp_min(1).to(dtype)
+    cut = upper * (_FIRST_CUT_PER_COLUMN * p / rows_per_item).clamp(_FIRST_CUT, _FIRST_CUT_MAX)
     iters = max(1, max_iter)
     # the locked pairs (eigenvectors, eigenvalues); x, theta: the active block
     x_l = torch.zeros(b, n, 0, dtype=dtype, device=dev)
@@ -195,6 +254,14 @@ def _eigs_chebyshev(
     for it in range(iters):
         pa = x.shape[-1]
         y = _chebyshev_filter(lap, rows, x.to(fd).reshape(b * n, pa), degree, cut, upper)
+        if it == 0:
+            # from a random block, a second pass of the first filter (re-orthonormalised in
+            # between, the polynomial's growth would squeeze the block's low end together)
+            # instead of a Rayleigh-Ritz step: the first round's Ritz values set a poor cut for
+            # the second filter (often above λ_p), and the first cut is already near λ_p
+            q = _cholesky_qr(y.reshape(b, n, pa).to(dtype))
+            if q is not None:
+                y = _chebyshev_filter(lap, rows, q.to(fd).reshape(b * n, pa), degree, cut, upper)
         y = y.reshape(b, n, pa).to(dtype)
         if x_l.shape[-1]:
             # the filter amplifies what is left of the locked (lowest) directions most: remove it
