@@ -7,7 +7,9 @@ fast the default training command runs against an earlier commit.
    ``data`` (making the batch: the pairs and their virtual matches), ``eig`` (graph + k_e = 32
    eigenpairs of the batch, which the data workers compute), ``forward``, ``loss_cls``,
    ``loss_geom`` (the geometric loss), ``backward`` (of both losses), ``optimizer`` (Adam), and
-   the whole ``step``. Reported: median ms, steps/s and matches/s, and for the stages with
+   the whole ``step``; and ``data_without_virtual``, the data stage as the default command makes
+   it (no virtual matches while the geometric loss cannot start; not part of the ``step``).
+   Reported: median ms, steps/s and matches/s, and for the stages with
    matrix products their ratio to the FLOP-limit time: the FLOPs counted by
    ``torch.utils.flop_counter`` divided by the GEMM rate measured in the same run (128 x 128
    by 128 x 16000 float32 products, the network's shape).
@@ -126,6 +128,16 @@ def breakdown(n: int, repeat: int, peak: float) -> dict:
         steps.append(time.perf_counter() - t0)
     ms = {k: 1000 * statistics.median(v) for k, v in times.items()}
     ms["step"] = 1000 * statistics.median(steps)
+    # the data stage as the training command makes it when the geometric loss cannot start
+    # within the run (the quick profile): pairs without virtual correspondences
+    plain = SyntheticStream(SyntheticConfig(n_range=(n, n), virtual=False))
+    no_virtual = []
+    for _ in range(repeat):
+        j[0] += 1
+        t = time.perf_counter()
+        pad_collate([plain[Draw(0, j[0], k, 0)] for k in range(8)])
+        no_virtual.append(time.perf_counter() - t)
+    ms["data_without_virtual"] = 1000 * statistics.median(no_virtual)
     fwd_flops = _flops(forward)
     loss_cls()
     loss_geom()

@@ -80,6 +80,21 @@ def test_pad_collate_keeps_every_row():
     assert with_eig["eigvecs"].shape == (3, n, 8)
 
 
+def test_training_pairs_without_virtual_matches_are_otherwise_the_same():
+    # the generator draws nothing for the virtual matches: switching them off changes no pair
+    with_v, without = (
+        SyntheticDataModule(batch_size=3, n_range=(80, 120), train_virtual=v) for v in (True, False)
+    )
+    a, b = next(iter(with_v.train_dataloader())), next(iter(without.train_dataloader()))
+    assert a["virtual"].shape == (3, 400, 4) and "virtual" not in b
+    assert a.keys() - {"virtual"} == b.keys()
+    for key in b:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    # validation pairs keep them (the validation's geometric loss)
+    assert next(iter(without.val_dataloader()))["virtual"].shape[1] == 400
+    assert "virtual" not in sample_pair(5, SyntheticConfig(virtual=False))
+
+
 def test_datamodule_streams_and_rejects_unknown_options():
     dm = SyntheticDataModule(batch_size=2, val_size=3, n_range=(50, 80))
     val = list(dm.val_dataloader())

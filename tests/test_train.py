@@ -108,6 +108,25 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
     assert (tmp_path / "csv").is_dir() and (tmp_path / "tensorboard").is_dir()
 
 
+def test_training_pairs_carry_virtual_matches_only_when_the_geometric_loss_can_start(tmp_path):
+    from lmc_kornia.train import _virtual_only_if_used, geometric_loss_in_run
+
+    def decide(*overrides: str) -> bool:
+        cfg = train_cfg(list(overrides), tmp_path)
+        dm = SyntheticDataModule(val_size=2, train_virtual="data.train_virtual=false" not in overrides)
+        _virtual_only_if_used(dm, cfg)
+        assert dm.train_virtual == geometric_loss_in_run(cfg)
+        return dm.train_virtual
+
+    assert not decide()  # the quick profile: 400 steps, the loss from step 20,000
+    assert decide("loss.geom_loss_start=399")
+    assert not decide("loss.geom_loss_start=400")
+    assert not decide("loss.geom_loss_start=0", "loss.geom_loss_weight=0")
+    assert decide("trainer.max_steps=-1")
+    with pytest.raises(ValueError, match="train_virtual=false, but the geometric loss starts at step 0"):
+        decide("loss.geom_loss_start=0", "data.train_virtual=false")
+
+
 def test_tune_threshold_picks_the_best_validation_f1():
     from lmc_kornia.train import tune_threshold
     from lmc_kornia.training.module import LMCLightningModule

@@ -97,6 +97,42 @@ def _side_by_side(metrics: dict[str, float], stage: str) -> dict[str, dict[str, 
     }
 
 
+def geometric_loss_in_run(cfg: DictConfig) -> bool:
+    """Whether the geometric loss can take part in training: ``loss.geom_loss_weight > 0`` and
+    ``loss.geom_loss_start < trainer.max_steps`` (no limit when ``max_steps`` is unset or −1).
+
+    When it cannot, the training pairs need no virtual correspondences (the loss's only input
+    from the data), and a DataModule that makes them (``train_virtual``) is told to skip them.
+    """
+    loss = cfg.get("loss") or {}
+    if float(loss.get("geom_loss_weight", 0.5)) <= 0:
+        return False
+    max_steps = cfg.trainer.get("max_steps")
+    if max_steps is None or int(max_steps) < 0:
+        return True
+    return int(loss.get("geom_loss_start", 20_000)) < int(max_steps)
+
+
+def _virtual_only_if_used(datamodule: Any, cfg: DictConfig) -> None:
+    """Skip the training pairs' virtual correspondences where no step can use them (see above)."""
+    if not hasattr(datamodule, "train_virtual"):
+        return
+    if geometric_loss_in_run(cfg):
+        if not datamodule.train_virtual:
+            raise ValueError(
+                f"data.train_virtual=false, but the geometric loss starts at step "
+                f"{cfg.loss.geom_loss_start} < trainer.max_steps={cfg.trainer.max_steps}: it would "
+                "have no virtual correspondences (set loss.geom_loss_weight=0 to train without it)"
+            )
+    elif datamodule.train_virtual:
+        datamodule.train_virtual = False
+        log.info(
+            "training pairs without virtual correspondences: the geometric loss cannot start "
+            "within trainer.max_steps (loss.geom_loss_start=%s)",
+            cfg.get("loss", {}).get("geom_loss_start"),
+        )
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Train, validate the best checkpoint, write ``lmc_refiner.pt`` and ``summary.json``.
 
@@ -106,6 +142,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     L.seed_everything(cfg.seed, workers=True)
     datamodule = instantiate(cfg.data, _convert_="all")  # plain lists and dicts for the library
+    _virtual_only_if_used(datamodule, cfg)
     normalization = getattr(datamodule, "normalization", "intrinsics")
     module = LMCLightningModule(
         model=OmegaConf.to_container(cfg.model, resolve=True),  # type: ignore[arg-type]

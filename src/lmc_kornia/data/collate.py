@@ -58,12 +58,13 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
         out["t"] = torch.as_tensor(
             np.stack([np.reshape(it.get("t", np.zeros(3)), 3) for it in items]), dtype=torch.float32
         )
-        v = max(len(it.get("virtual", ())) for it in items)
-        virt = torch.zeros(b, v, 4, dtype=torch.float32)
-        for i, it in enumerate(items):
-            if "virtual" in it:
-                virt[i] = torch.as_tensor(np.asarray(it["virtual"]), dtype=torch.float32)
-        out["virtual"] = virt
+        if any("virtual" in it for it in items):
+            v = max(len(it.get("virtual", ())) for it in items)
+            virt = torch.zeros(b, v, 4, dtype=torch.float32)
+            for i, it in enumerate(items):
+                if "virtual" in it:
+                    virt[i] = torch.as_tensor(np.asarray(it["virtual"]), dtype=torch.float32)
+            out["virtual"] = virt
     if all("eigvals" in it for it in items) and len({len(it["eigvals"]) for it in items}) == 1:
         ke = len(items[0]["eigvals"])  # eigenpairs cached with the pairs: padding rows stay zero
         vecs = torch.zeros(b, n, ke, dtype=torch.float32)

@@ -53,6 +53,9 @@ class SyntheticConfig:
     objects: tuple[int, int] = (2, 5)
     object_motion_px: tuple[float, float] = (8.0, 60.0)
     virtual_grid: int = 20
+    #: make the virtual correspondences (static mode): the geometric loss's only input from the
+    #: pair, and three quarters of the time to make one (2.8 of ~3.8 ms at 200-600 matches)
+    virtual: bool = True
     features: bool = False
 
     def __post_init__(self) -> None:
@@ -209,8 +212,7 @@ def _sample_static(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, 
     roll = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
     x0, x1 = pixels_to_camera(p0, K0), pixels_to_camera(p1, K1)
     t_unit = t / np.linalg.norm(t)
-    E = essential_from_pose(R, t_unit)
-    return {
+    pair = {
         "xs": np.concatenate([x0, x1], 1).astype(np.float32),
         "labels": labels.astype(np.float32),
         "R": R.astype(np.float32),
@@ -218,10 +220,15 @@ def _sample_static(rng: np.random.Generator, cfg: SyntheticConfig) -> dict[str, 
         "K0": K0.astype(np.float32),
         "K1": K1.astype(np.float32),
         "hw": np.array(cfg.image_hw, dtype=np.float32),
-        "virtual": virtual_correspondences(E, cfg.image_hw, K0, K1, cfg.virtual_grid).astype(np.float32),
         "pixels": np.concatenate([p0, p1], 1).astype(np.float32),
         **(_simulated_sift_features(rng, look_alike, roll, K1[0, 0] / K0[0, 0]) if cfg.features else {}),
     }
+    if cfg.virtual:  # no random draw: the pair is the same either way
+        virtual = virtual_correspondences(
+            essential_from_pose(R, t_unit), cfg.image_hw, K0, K1, cfg.virtual_grid
+        )
+        pair["virtual"] = virtual.astype(np.float32)
+    return pair
 
 
 def _simulated_sift_features(
@@ -340,7 +347,7 @@ def sample_pair(seed: int | np.random.Generator, cfg: SyntheticConfig | None = N
     Returns:
         dict with ``xs`` (N, 4) float32 normalised, ``labels`` (N,) in {+1, −1, 0},
         ``pixels`` (N, 4), ``hw`` (2,) as (H, W); static mode adds ``R`` (3, 3), ``t`` (3,)
-        unit, ``K0``, ``K1`` (3, 3) and ``virtual`` (grid², 4).
+        unit, ``K0``, ``K1`` (3, 3) and (unless ``cfg.virtual`` is false) ``virtual`` (grid², 4).
     """
     cfg = cfg or SyntheticConfig()
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -395,6 +402,11 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
         eig: optional eigenpair settings to compute eigenpairs in the workers
             (see :func:`lmc_kornia.data.pad_collate`); None computes them on the device.
         same_n: the pairs of a training batch share one number of matches (no padding).
+        train_virtual: the training pairs come with virtual correspondences (validation and
+            test pairs always do, when ``virtual`` is on). ``python -m lmc_kornia.train`` turns
+            it off when the geometric loss cannot start within ``trainer.max_steps`` (as in the
+            quick profile: 400 steps, the loss from step 20,000): the batches are otherwise the
+            same, and made 3.6x faster.
         **generator: fields of :class:`SyntheticConfig` (``mode``, ``n_range``, ...).
     """
 
@@ -406,10 +418,11 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
         seed: int = 0,
         eig: dict[str, Any] | None = None,
         same_n: bool = True,
+        train_virtual: bool = True,
         **generator: Any,
     ) -> None:
         super().__init__()
-        self.same_n = same_n
+        self.same_n, self.train_virtual = same_n, train_virtual
         known = set(asdict(SyntheticConfig()))
         unknown = set(generator) - known
         if unknown:
@@ -442,7 +455,8 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         stream = self.stream(None, self.batch_size, self.seed + 1)
-        return self._loader(SyntheticStream(self.cfg, self.same_n), batch_sampler=stream)
+        cfg = replace(self.cfg, virtual=self.cfg.virtual and self.train_virtual)
+        return self._loader(SyntheticStream(cfg, self.same_n), batch_sampler=stream)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(SyntheticPairs(self.val_size, self.seed, self.cfg))

@@ -10,3 +10,4 @@ outlier_ratio: [0.7, 0.95]
 structured_fraction: 0.15
 features: false          # simulate SIFT attributes and build LMCNet-F features
 eig: null                # e.g. {k_e: 32}: compute eigenpairs in the data workers
+train_virtual: true      # virtual matches in training pairs; off by itself when the geometric loss cannot start
