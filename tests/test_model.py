@@ -299,6 +299,48 @@ def test_fast_instance_norm_equals_torch_instance_norm(dtype):
     assert torch.autograd.gradcheck(lambda x, w, bias: instance_norm_affine(x, w, bias, 1e-5), (x, w, bias))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_training_norms_from_raw_moments_equal_torchs(dtype):
+    import torch.nn.functional as F
+
+    from lmc_kornia.model.ops import MaskedBatchNorm, _BatchNormTrain, instance_norm
+
+    torch.manual_seed(0)
+    tol = 5e-5 if dtype == torch.float32 else 1e-10
+    # channels with |mean| / std from 0 to 1e4: above 10 the raw moments would cancel, and the
+    # variance is the centred two-pass one
+    for spread in (torch.ones(6), torch.logspace(-2, 1, 6)):
+        x = torch.randn(3, 6, 500, dtype=torch.float64) * spread.double()[:, None]
+        x = (x + torch.tensor([0.0, 1.0, -5.0, 10.0, 100.0, 0.5], dtype=torch.float64)[:, None]).to(dtype)
+        x.requires_grad_()
+        g = torch.randn(3, 6, 500, dtype=dtype)
+        ours, ref = MaskedBatchNorm(6).to(dtype).train(), torch.nn.BatchNorm1d(6).double().train()
+        with torch.no_grad():
+            ours.weight.uniform_()
+            ref.weight.copy_(ours.weight)
+        y = ours(x)
+        (dx,) = torch.autograd.grad(y, x, g)
+        x64 = x.detach().double().requires_grad_()
+        y64 = ref(x64)
+        (dx64,) = torch.autograd.grad(y64, x64, g.double())
+        torch.testing.assert_close(y.double(), y64, atol=tol, rtol=tol)
+        torch.testing.assert_close(dx.double(), dx64, atol=tol, rtol=tol)
+        torch.testing.assert_close(ours.running_mean.double(), ref.running_mean, atol=tol, rtol=tol)
+        torch.testing.assert_close(ours.running_var.double(), ref.running_var, atol=tol, rtol=tol)
+        assert int(ours.num_batches_tracked) == 1
+        y = instance_norm(x, None, 1e-3)
+        (dx,) = torch.autograd.grad(y, x, g)
+        y64 = F.instance_norm(x64, eps=1e-3)
+        (dx64,) = torch.autograd.grad(y64, x64, g.double())
+        torch.testing.assert_close(y.double(), y64, atol=tol, rtol=tol)
+        torch.testing.assert_close(dx.double(), dx64, atol=tol, rtol=tol)
+    x = torch.randn(2, 4, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(4, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, w, b: _BatchNormTrain.apply(x, w, b, 1e-5)[0], (x, w, bias))
+    assert torch.autograd.gradcheck(lambda x: instance_norm(x, None, 1e-3), (x,))
+
+
 def _masked_norm_reference(x, w, eps, dims):
     """The masked norm as plain autograd ops (what the fused functions replace)."""
     cnt = w.sum(dims, keepdim=True).clamp_min(1.0)

@@ -2,9 +2,11 @@
 
 Written here rather than taken from ``torch.nn`` because of measured costs on the CPU:
 oneDNN's 1x1 convolution swings 3-5x with N where MKL's batched GEMM is steady
-(:func:`pointwise`), torch's instance norm has no mask and its training-mode statistics are a
-slow Welford pass (:func:`instance_norm`, :func:`instance_norm_affine`), and masked norms made of
-autograd elementwise ops doubled a padded training step (:class:`MaskedBatchNorm`). Each gives
+(:func:`pointwise`), torch's instance norm has no mask and the training-mode statistics of its
+batch and instance norms are a slow Welford pass (:func:`instance_norm`,
+:func:`instance_norm_affine`, :class:`_BatchNormTrain`: the default training step 1.06x faster),
+and masked norms made of autograd elementwise ops doubled a padded training step
+(:class:`MaskedBatchNorm`). Each gives
 the same numbers as the torch composition it replaces (tests compare them, gradcheck in float64).
 """
 
@@ -141,6 +143,9 @@ def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
         x: :math:`(B, C, N)`; mask: :math:`(B, N)` or None.
     """
     if mask is None and x.shape[-1] > 1:
+        if torch.is_grad_enabled() and x.requires_grad and _raw_moment_norm_ok(x):
+            b, c, n = x.shape
+            return _BatchNormTrain.apply(x.reshape(1, b * c, n), None, None, eps)[0].reshape(b, c, n)
         return F.instance_norm(x, eps=eps)
     with full_precision(x.device):
         x = widen(x)
@@ -153,6 +158,59 @@ def _tracing() -> bool:
     CPU fast path branches on the batch size)."""
     compiler = torch.compiler
     return bool(compiler.is_compiling() or (hasattr(compiler, "is_exporting") and compiler.is_exporting()))
+
+
+# the raw-moment variance E[x²] − mean² loses ~eps·(1 + mean²/var) of itself to cancellation:
+# above this ratio (rare: a channel far from zero mean) the centred two-pass variance instead
+_RAW_MOMENT_MAX_RATIO = 100.0
+
+
+def _raw_moment_norm_ok(x: Tensor) -> bool:
+    return (
+        x.dim() == 3
+        and x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.float64)
+        and not _tracing()
+    )
+
+
+class _BatchNormTrain(torch.autograd.Function):
+    """Training-mode batch norm of an unmasked :math:`(B, C, N)`, statistics over ``(B, N)``.
+
+    The numbers of ``F.batch_norm(x, None, None, weight, bias, training=True)`` up to rounding,
+    with fewer passes over memory on the CPU: torch's training forward takes its statistics in
+    a Welford pass that is slow there (~360 µs at ``(8, 128, 400)`` on 2 cores, ~570 µs within
+    a training step, against ~13 µs for a sum and ~25 µs for a row norm of the same tensor). Here
+    the mean and the biased variance come from the raw moments (a sum and a norm over the
+    contiguous last axis; the centred two-pass variance where ``mean² > 100 var``, whose raw form
+    would lose digits), the output from one eval-mode ``batch_norm`` pass with them, and the
+    backward is torch's ``native_batch_norm_backward``. An instance norm is this on the
+    ``(1, B C, N)`` view (:func:`instance_norm`). Returns ``y`` and the batch's mean and biased
+    variance :math:`(C,)` (for the running averages). First-order gradients only.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: float):  # type: ignore[override]
+        b, _, n = x.shape
+        cnt = b * n
+        mean = x.sum(-1).sum(0).div_(cnt)
+        var = torch.linalg.vector_norm(x, dim=-1).square_().sum(0).div_(cnt).sub_(mean.square())
+        if bool((mean.square() > _RAW_MOMENT_MAX_RATIO * var).any()):
+            var = torch.linalg.vector_norm(x - mean[:, None], dim=-1).square_().sum(0).div_(cnt)
+        y = F.batch_norm(x, mean, var, weight, bias, eps=eps)
+        ctx.save_for_backward(x, weight, mean, (var + eps).rsqrt_())
+        ctx.eps = eps
+        ctx.mark_non_differentiable(mean, var)
+        return y, mean, var
+
+    @staticmethod
+    def backward(ctx, g: Tensor, *_: Tensor):  # type: ignore[override]
+        x, weight, mean, invstd = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        dx, dw, db = torch.ops.aten.native_batch_norm_backward(
+            g, x, weight, None, None, mean, invstd, True, ctx.eps, [need[0], need[1], need[2]]
+        )
+        return dx, dw, db, None
 
 
 def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> Tensor:
@@ -202,20 +260,27 @@ class MaskedBatchNorm(nn.BatchNorm1d):
         return scale, shift
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:  # type: ignore[override]
-        if mask is None or not self.training or bool(mask.all()):
+        if not self.training:
             return super().forward(x)
-        with full_precision(x.device):
-            x = widen(x)
-            w = mask[:, None, :].to(x.dtype)
-            weight = self.weight if self.affine else torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
-            bias = self.bias if self.affine else torch.zeros(x.shape[1], dtype=x.dtype, device=x.device)
-            y, mean, var = _MaskedBatchNorm.apply(x, w, weight, bias, self.eps)
+        if mask is None or bool(mask.all()):
+            if not _raw_moment_norm_ok(x):
+                return super().forward(x)
+            y, mean, var = _BatchNormTrain.apply(x, self.weight, self.bias, self.eps)
+            cnt = torch.tensor(float(x.shape[0] * x.shape[2]), dtype=var.dtype)
+        else:
+            with full_precision(x.device):
+                x = widen(x)
+                w = mask[:, None, :].to(x.dtype)
+                ones = torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
+                weight = self.weight if self.affine else ones
+                bias = self.bias if self.affine else torch.zeros_like(ones)
+                y, mean, var = _MaskedBatchNorm.apply(x, w, weight, bias, self.eps)
+            cnt = w.sum()
         if self.track_running_stats and self.running_mean is not None and self.running_var is not None:
             with torch.no_grad():
                 assert self.num_batches_tracked is not None
                 self.num_batches_tracked += 1
                 mom = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                cnt = w.sum()
                 unbiased = var * cnt / (cnt - 1).clamp_min(1.0)
                 self.running_mean.lerp_(mean.to(self.running_mean.dtype), mom)
                 self.running_var.lerp_(unbiased.to(self.running_var.dtype), mom)
