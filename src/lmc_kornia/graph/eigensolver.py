@@ -33,7 +33,8 @@ EigMethod = Literal["auto", "chebyshev", "dense", "scipy"]
 # the first filter damps [cut, λ_max], cut = max(0.1, 1.5 p / n) λ_max for a block of p columns
 # on n nodes: the p-th eigenvalue of these kNN graphs lies near (1.5-2) p / n λ_max (e.g. 0.13-0.19
 # λ_max for p = 192 of n = 2000 on real pairs), and a cut below the wanted pairs damps them too:
-# 0.1 λ_max made k_e = 128 at N = 2000 take 3-5 rounds, 1.5 p / n takes 3
+# 0.1 λ_max made k_e = 128 at N = 2000 take 3-5 Rayleigh-Ritz rounds, 1.5 p / n (with the first
+# round's two filter passes) takes 2
 _FIRST_CUT = 0.1
 _FIRST_CUT_PER_COLUMN = 1.5
 _FIRST_CUT_MAX = 0.5
@@ -63,7 +64,8 @@ def _rayleigh_ritz(
     the first, from a random block), else ``W = D V Λ^{-1/2}`` from ``S' = V Λ Vᵀ`` where
     ``cond(S') <= 1e8``. The Cholesky factor costs a fifteenth of that ``eigh`` (0.1 against
     1.4 ms at p = 192). A block too ill-conditioned for both takes a Householder QR first. That
-    happens when p is large next to N: the first round at N = 400, k_e = 32 in training.
+    happens when p is large next to N: e.g. once per solve of a training batch of 8 x 250
+    matches at k_e = 32, never at 400 or 600, nor in LMF at N = 2000.
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
@@ -149,8 +151,8 @@ def _chebyshev_filter(
     columns of each item: without that a float32 filter of degree 24 overflowed to inf/NaN on
     real training batches. That is every 9 degrees at ``|t| = 199`` and never within 12 degrees
     at ``|t| = 1.3`` (LMF's later rounds): each rescaling is a pass over the block, 10 % of LMF
-    when it was every 4 degrees. Per column, not per item, since the columns' growth can differ by more
-    than float32's range; 1-norms, not maxima, since torch's column ``amax`` of a row-major
+    when it was every 4 degrees. Per column, not per item, since the columns' growth can differ
+    by more than float32's range; 1-norms, not maxima, since torch's column ``amax`` of a row-major
     ``(N, 48)`` block is a slow strided reduction (5x a column sum, 13 % of the filter).
     """
     b, n = lap.shape

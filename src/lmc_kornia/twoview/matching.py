@@ -43,14 +43,17 @@ def match_attributes(
     # one distance matrix for the three matchers (what kornia computes for float32 on its own)
     dm = torch.cdist(d0, d1)
     _, idx = match_nn(d0, d1, dm)
-    # the two nearest neighbours of every image-0 keypoint by the matrix, their distances taken
-    # exactly: the matrix's GEMM (‖a‖² + ‖b‖² − 2ab) rounds differently from run to run, which
-    # moved stored Lowe ratios by up to 4e-4 between two preparations of the same pair
-    nn2 = dm.topk(2, dim=1, largest=False).indices
-    exact = torch.linalg.vector_norm(d0[:, None] - d1[nn2], dim=-1)
-    second = exact[:, 1]
-    r = torch.where(second > 0, exact[:, 0] / second.clamp_min(torch.finfo(second.dtype).tiny), 1.0).numpy()
-    dist = exact[idx[:, 0], :1]
+    # the Lowe ratio from exact distances: the matrix's GEMM (‖a‖² + ‖b‖² − 2ab) rounds
+    # differently from run to run (MKL's kernels depend on the buffers' alignment), which moved
+    # stored ratios by up to 4e-4 between two preparations of the same pair, and by 3e-5 still
+    # when only the distances of its two nearest were exact (a near-tie for the second place
+    # went either way). The matrix only proposes four candidates; the best two of their exact
+    # distances give the ratio
+    cand = dm.topk(min(4, len(d1)), dim=1, largest=False).indices
+    exact = torch.linalg.vector_norm(d0[:, None] - d1[cand], dim=-1)
+    first, second = exact.topk(2, dim=1, largest=False).values.unbind(1)
+    r = torch.where(second > 0, first / second.clamp_min(torch.finfo(second.dtype).tiny), 1.0).numpy()
+    dist = exact[idx[:, 0], :1]  # to the matched keypoint (the matrix's nearest, cand[:, 0])
     _, mnn_idx = match_mnn(d0, d1, dm)
     mutual = np.zeros(len(d0), bool)
     mutual[mnn_idx[:, 0].numpy()] = True
