@@ -51,6 +51,16 @@ _CHOL_MAX_COND = 1e6
 _GRAM_MAX_COND = 1e8
 
 
+def _scaled_gram(y: Tensor) -> tuple[Tensor, Tensor]:
+    """``D`` :math:`(B, p)` and the Jacobi-scaled Gram matrix ``S' = D yᵀy D`` :math:`(B, p, p)` of a
+    block :math:`(B, N, p)`, with ``D`` the inverse column norms (``S'`` has a unit diagonal): the
+    filter leaves columns of very different norms, and equilibrating them takes ``cond(yᵀy)``
+    down to (near) its optimum."""
+    gram = y.transpose(1, 2) @ y
+    scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
+    return scale, gram * scale.unsqueeze(1) * scale.unsqueeze(2)
+
+
 def _rayleigh_ritz(
     lap: GraphLaplacian, y: Tensor, with_lx: bool = True
 ) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -69,11 +79,7 @@ def _rayleigh_ritz(
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
-    gram = yt @ y
-    # Jacobi scaling first, S' = D S D with unit diagonal: the filter leaves columns of very
-    # different norms, and equilibrating them takes cond(S) down to (near) its optimum
-    scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
-    scaled = gram * scale.unsqueeze(1) * scale.unsqueeze(2)
+    scale, scaled = _scaled_gram(y)
     chol, info = torch.linalg.cholesky_ex(scaled)
     pivots = torch.diagonal(chol, dim1=1, dim2=2)
     # S' = R Rᵀ has a unit diagonal, so cond(S') >= 1 / min(R_ii)²
@@ -193,9 +199,8 @@ def _cholesky_qr(y: Tensor) -> Tensor | None:
     """An orthonormal basis of ``span(y)`` :math:`(B, N, p)` by Cholesky QR, or None if the
     (Jacobi-scaled) Gram matrix is numerically singular. Orthonormal to ~eps·cond(yᵀy): enough
     to steer the next filter, not for Ritz vectors."""
-    gram = y.transpose(1, 2) @ y
-    scale = torch.diagonal(gram, dim1=1, dim2=2).clamp_min(torch.finfo(y.dtype).tiny).rsqrt()
-    chol, info = torch.linalg.cholesky_ex(gram * scale.unsqueeze(1) * scale.unsqueeze(2))
+    scale, scaled = _scaled_gram(y)
+    chol, info = torch.linalg.cholesky_ex(scaled)
     if bool((info != 0).any()):
         return None
     return torch.linalg.solve_triangular(chol.transpose(1, 2), y * scale.unsqueeze(1), upper=True, left=False)
