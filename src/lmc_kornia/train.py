@@ -21,6 +21,7 @@ Examples::
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import platform
@@ -104,13 +105,16 @@ def geometric_loss_in_run(cfg: DictConfig) -> bool:
     When it cannot, the training pairs need no virtual correspondences (the loss's only input
     from the data), and a DataModule that makes them (``train_virtual``) is told to skip them.
     """
-    loss = cfg.get("loss") or {}
-    if float(loss.get("geom_loss_weight", 0.5)) <= 0:
+    # what the training module gets: the loss group's values over the module's own defaults
+    defaults = inspect.signature(LMCLightningModule).parameters
+    loss = {k: defaults[k].default for k in ("geom_loss_weight", "geom_loss_start")}
+    loss.update(cfg.get("loss") or {})
+    if float(loss["geom_loss_weight"]) <= 0:
         return False
     max_steps = cfg.trainer.get("max_steps")
     if max_steps is None or int(max_steps) < 0:
         return True
-    return int(loss.get("geom_loss_start", 20_000)) < int(max_steps)
+    return int(loss["geom_loss_start"]) < int(max_steps)
 
 
 def _virtual_only_if_used(datamodule: Any, cfg: DictConfig) -> None:
