@@ -367,6 +367,81 @@ def test_locked_pairs_give_the_dense_eigenpairs_in_a_batch(monkeypatch):
     assert (lam[:, 1:] >= lam[:, :-1]).all()
 
 
+def test_locality_order_is_a_per_item_relabelling_with_a_narrow_band():
+    # P L Pᵀ of every item, its diagonal, mask and kNN lists relabelled alike, the padding rows
+    # kept in their item's block; the band of a random-order graph narrows several times
+    import lmc_kornia.graph.eigensolver as graph
+
+    xs = torch.rand(2, 900, 4, dtype=torch.float64)
+    mask = torch.ones(2, 900, dtype=torch.bool)
+    mask[1, 600:] = False
+    lap = graph_laplacian(xs, mask=mask, dtype=torch.float64)
+    new, order = graph._locality_order(lap)
+    for b in range(2):
+        assert torch.equal(order[b].sort().values, torch.arange(900))
+    dense, dense_new = lap.to_dense(), new.to_dense()
+    for b in range(2):
+        o = order[b]
+        torch.testing.assert_close(dense_new[b], dense[b][o][:, o], atol=0, rtol=0)
+    torch.testing.assert_close(new.diag, lap.diag.gather(1, order), atol=0, rtol=0)
+    assert torch.equal(new.mask, lap.mask.gather(1, order))
+    # neighbour j of node i in the new labels is the same node as before
+    at = order.unsqueeze(-1).expand(-1, -1, lap.knn_idx.shape[-1])
+    same = order.gather(1, new.knn_idx.flatten(1)).reshape(new.knn_idx.shape) == lap.knn_idx.gather(1, at)
+    assert bool(same[new.knn_valid].all())
+    x = torch.randn(2, 900, 3, dtype=torch.float64)
+    torch.testing.assert_close(
+        new.matvec(x.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))),
+        lap.matvec(x).gather(1, order.unsqueeze(-1).expand(-1, -1, 3)),
+    )
+
+    def band(lap):
+        return float((lap.rows() - lap.matrix.col_indices().long()).abs().double().mean())
+
+    assert band(new) < band(lap) / 3
+
+
+def test_eigenpairs_in_locality_order_equal_those_in_the_given_order(monkeypatch):
+    # the reordered solve runs the same iteration (start block reordered alike, the same λ_max
+    # estimate): its eigenpairs, mapped back, are those of the plain solve; and it is taken for
+    # large blocks on the CPU only
+    import lmc_kornia.graph.eigensolver as graph
+
+    calls = []
+    order_fn = graph._locality_order
+
+    def spy(lap):
+        calls.append(lap.shape)
+        return order_fn(lap)
+
+    monkeypatch.setattr(graph, "_locality_order", spy)
+    xs = torch.rand(2, 1500, 4, dtype=torch.float64)
+    mask = torch.ones(2, 1500, dtype=torch.bool)
+    mask[0, 1100:] = False
+    xs[0, 1100:] = float("nan")
+    lap = graph_laplacian(xs, mask=mask, dtype=torch.float64)
+    # in float64 the two agree to rounding (a start block not reordered alike: 7.5e-8); a float32
+    # filter rounds slightly different float64 iterates to float32
+    for k_e, filter_dtype, atol in ((128, torch.float32, 1e-7), (32, torch.float64, 1e-12)):
+        calls.clear()
+        lam, u = laplacian_eigenpairs(lap, k_e, method="chebyshev", filter_dtype=filter_dtype)
+        assert calls == [(2, 1500)]
+        monkeypatch.setattr(graph, "_REORDER_MIN_BYTES", float("inf"))
+        lam_p, u_p = laplacian_eigenpairs(lap, k_e, method="chebyshev", filter_dtype=filter_dtype)
+        monkeypatch.setattr(graph, "_REORDER_MIN_BYTES", 256 * 1024)
+        assert len(calls) == 1  # not taken where the threshold is not reached
+        torch.testing.assert_close(lam, lam_p, atol=1e-10, rtol=0)
+        torch.testing.assert_close(_projector(u), _projector(u_p), atol=atol, rtol=0)
+        assert (u[0, 1100:] == 0).all()
+    lam_d, u_d = laplacian_eigenpairs(lap, 32, method="dense")
+    torch.testing.assert_close(lam, lam_d, atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u), _projector(u_d), atol=1e-5, rtol=0)
+    # a training batch's blocks (8 x 400 rows, k_e = 32: 77 KB per item) stay in the given order
+    calls.clear()
+    laplacian_eigenpairs(graph_laplacian(torch.rand(8, 400, 4, dtype=torch.float64)), 32, method="chebyshev")
+    assert calls == []
+
+
 def test_the_float32_solver_of_apple_gpus_matches_float64(device):
     """MPS has no float64: there the graph and the eigen-solve run in float32 (solver_dtype)."""
     from lmc_kornia.graph import laplacian_eigenpairs, solver_dtype

@@ -9,8 +9,9 @@ interval), one fused sparse ``addmm`` per polynomial degree on a CSR matrix with
 and its diagonal stored, the filter in float32 and rescaled only as often as its growth requires,
 a first round that filters the random block twice at a cut that follows the block's width, a
 Rayleigh-Ritz step that whitens the block with its Gram matrix's Cholesky factor instead of a QR,
-and locking of converged pairs. Small graphs (a few hundred nodes) take the dense
-``torch.linalg.eigh`` path, which is then faster.
+locking of converged pairs, and on the CPU, for large blocks, the nodes in reverse Cuthill-McKee
+order (the filter's sparse products then read their block from cache). Small graphs (a few
+hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then faster.
 ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as ``method="scipy"`` for
 comparison; see ``benchmarks/`` for the measurements.
 """
@@ -217,6 +218,67 @@ def _start_block(b: int, n: int, p: int, dtype: torch.dtype, seed: int) -> Tenso
     return torch.randn(b, n, p, generator=gen, dtype=dtype)
 
 
+# a CPU solve whose filter block holds at least this many bytes per item first reorders the
+# nodes (reverse Cuthill-McKee, :func:`_locality_order`); below it the block stays in cache anyway
+_REORDER_MIN_BYTES = 256 * 1024
+
+
+def _block_width(lap: GraphLaplacian, k_e: int) -> int:
+    """Columns of the iterated block: ``k_e`` plus oversampling, at most the smallest item's rows."""
+    return min(int(lap.mask.sum(1).min()), k_e + max(8, int(_OVERSAMPLE * k_e)))
+
+
+def _locality_order(lap: GraphLaplacian) -> tuple[GraphLaplacian, Tensor]:
+    """``L`` with every item's nodes in reverse Cuthill-McKee order, and that order :math:`(B, N)`.
+
+    Row ``i`` of item ``b`` of the returned operator is row ``order[b, i]`` of ``lap`` (``P L Pᵀ``,
+    the same spectrum; eigenvectors map back by ``u[order] = u'``). The matches of a pair come in
+    the matcher's order, so a node's graph neighbours lie anywhere in ``[0, N)`` (a mean
+    ``|i − j|`` of ~450 over the stored entries of real 2000-match pairs): every degree of the
+    filter gathers rows of the ``N x p`` block from all over it, a block of 1.5 MB at
+    ``p = 192`` that does not stay in a core's cache. In RCM order the neighbours of a row lie
+    within ~100 rows of it. Measured on real 2000-match pairs (float32, 192 columns): one
+    degree 0.28-0.39 against 0.56-0.61 ms; with the ordering's cost (~0.5 ms) included, the
+    k_e = 128 eigen-solve of LMF 1.16x and the network's k_e = 32 one 1.05x faster, both 1.35x
+    at N = 8000 (docs/speed.md). Blocks that stay in cache gain nothing (``_REORDER_MIN_BYTES``:
+    1000 rows at k_e = 32, or a training batch's 8 x 200-600).
+    scipy's ``reverse_cuthill_mckee`` orders the whole block-diagonal matrix (one component or
+    more per item), and a stable sort by item keeps every item's rows in their block. The
+    reordered matrix's columns are relabelled, not re-sorted within rows (MKL does not need them
+    sorted; sorting cost 0.4 ms and gained nothing).
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    b, n = lap.shape
+    mat = lap.matrix
+    size = mat.shape[0]
+    csr = sp.csr_matrix(
+        (mat.values().numpy(), mat.col_indices().numpy(), mat.crow_indices().numpy()), shape=(size, size)
+    )
+    rcm = reverse_cuthill_mckee(csr, symmetric_mode=True).astype(np.int64)
+    perm = rcm[np.argsort(rcm // n, kind="stable")]
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(size, dtype=np.int64)
+    rows = csr[perm]
+    cols = inv[rows.indices]
+    matrix = _csr(
+        torch.from_numpy(rows.indptr.astype(np.int64)),
+        torch.from_numpy(cols),
+        torch.from_numpy(rows.data),
+        size,
+    )
+    order = torch.from_numpy(perm.reshape(b, n) - np.arange(b)[:, None] * n)
+    inverse = torch.from_numpy(inv.reshape(b, n) - np.arange(b)[:, None] * n)
+    k = lap.knn_idx.shape[-1]
+    at = order.unsqueeze(-1).expand(b, n, k)
+    knn_idx = inverse.gather(1, lap.knn_idx.gather(1, at).reshape(b, n * k)).reshape(b, n, k)
+    reordered = GraphLaplacian(
+        matrix, lap.diag.gather(1, order), lap.mask.gather(1, order), knn_idx, lap.knn_valid.gather(1, at)
+    )
+    return reordered, order
+
+
 def _eigs_chebyshev(
     lap: GraphLaplacian,
     k_e: int,
@@ -226,7 +288,38 @@ def _eigs_chebyshev(
     seed: int,
     filter_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor]:
+    """:func:`_subspace_iteration` from the seeded start block, on CPU in a locality order of the
+    nodes where the block is large (:func:`_locality_order`; the start block's rows are reordered
+    alike, so both orders run the same iteration up to rounding)."""
+    b, n = lap.shape
+    fd = filter_dtype or lap.diag.dtype
+    p = _block_width(lap, k_e)
+    start = _start_block(b, n, p, fd, seed).to(lap.diag.device)
+    gersh = lap.upper_bound()
+    upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh)
+    big = n * p * torch.empty((), dtype=fd).element_size() >= _REORDER_MIN_BYTES
+    if lap.diag.device.type != "cpu" or not big:
+        return _subspace_iteration(lap, k_e, tol, max_iter, degree, start, upper, gersh)
+    reordered, order = _locality_order(lap)
+    start = start.gather(1, order.unsqueeze(-1).expand(b, n, p))
+    vals, vecs = _subspace_iteration(reordered, k_e, tol, max_iter, degree, start, upper, gersh)
+    return vals, torch.empty_like(vecs).scatter_(1, order.unsqueeze(-1).expand_as(vecs), vecs)
+
+
+def _subspace_iteration(
+    lap: GraphLaplacian,
+    k_e: int,
+    tol: float,
+    max_iter: int,
+    degree: int,
+    start: Tensor,
+    upper: Tensor,
+    gersh: Tensor,
+) -> tuple[Tensor, Tensor]:
     """Chebyshev-filtered subspace iteration with locking of converged pairs.
+
+    ``start``: the random block :math:`(B, N, p)` in the filter's dtype; ``upper``, ``gersh``
+    :math:`(B,)`: the Lanczos estimate and the Gershgorin bound of ``λ_max``.
 
     Every round filters the active block, projects out the locked eigenvectors and runs
     Rayleigh-Ritz on what is left. A column of the active block is locked (hard locking: kept
@@ -244,13 +337,11 @@ def _eigs_chebyshev(
     # in its Gram matrix: k_e = 128 then needed a round more)
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
-    fd = filter_dtype or dtype
-    p = min(int(lap.mask.sum(1).min()), k_e + max(8, int(_OVERSAMPLE * k_e)))
+    fd = start.dtype
+    p = start.shape[-1]
     rows = lap.rows()
-    gersh = lap.upper_bound(rows)
-    upper = lanczos_upper_bound(lap, seed=seed, gershgorin=gersh) * 1.01
-    gersh = gersh * 1.01
-    x = _start_block(b, n, p, fd, seed).to(dev) * lap.mask.unsqueeze(-1)
+    upper, gersh = upper * 1.01, gersh * 1.01
+    x = start * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [cut, λ_max]
     rows_per_item = lap.mask.sum(1).clamp_min(1).to(dtype)
     cut = upper * (_FIRST_CUT_PER_COLUMN * p / rows_per_item).clamp(_FIRST_CUT, _FIRST_CUT_MAX)
