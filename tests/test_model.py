@@ -341,6 +341,69 @@ def test_training_norms_from_raw_moments_equal_torchs(dtype):
     assert torch.autograd.gradcheck(lambda x: instance_norm(x, None, 1e-3), (x,))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_instance_then_batch_norm_equals_the_composition(dtype):
+    # BN(IN(x)) in training mode from one set of statistics: output, gradients of x, γ and β,
+    # and the running statistics equal torch's composed instance_norm + BatchNorm1d (float64
+    # reference), also for rows far from zero mean (the centred variance); gradchecked
+    import torch.nn.functional as F
+
+    from lmc_kornia.model.layers import NormActConv
+    from lmc_kornia.model.ops import MaskedBatchNorm, _InstanceBatchNormTrain, instance_batch_norm
+
+    torch.manual_seed(0)
+    tol = 5e-5 if dtype == torch.float32 else 1e-10
+    for offset in (0.0, 5.0):  # |mean| / std up to ~1e2 with the offset: the centred variance
+        x = (
+            torch.randn(3, 6, 500, dtype=torch.float64)
+            * torch.logspace(-1, 1, 6, dtype=torch.float64)[:, None]
+        )
+        x = (x + offset * torch.randn(3, 6, 1, dtype=torch.float64)).to(dtype).requires_grad_()
+        g = torch.randn(3, 6, 500, dtype=dtype)
+        ours, ref = MaskedBatchNorm(6).to(dtype).train(), torch.nn.BatchNorm1d(6).double().train()
+        with torch.no_grad():
+            ours.weight.uniform_(0.5, 2.0)
+            ours.bias.uniform_(-1.0, 1.0)
+            ref.weight.copy_(ours.weight)
+            ref.bias.copy_(ours.bias)
+        for _ in range(2):  # the running statistics after two updates
+            y = instance_batch_norm(x, ours, 1e-3)
+            x64 = x.detach().double().requires_grad_()
+            y64 = ref(F.instance_norm(x64, eps=1e-3))
+        dx, dw, db = torch.autograd.grad(y, (x, ours.weight, ours.bias), g)
+        dx64, dw64, db64 = torch.autograd.grad(y64, (x64, ref.weight, ref.bias), g.double())
+        for a, b in ((y, y64), (dx, dx64), (dw, dw64), (db, db64)):
+            torch.testing.assert_close(a.double(), b, atol=tol, rtol=tol)
+        torch.testing.assert_close(ours.running_mean.double(), ref.running_mean, atol=tol, rtol=tol)
+        torch.testing.assert_close(ours.running_var.double(), ref.running_var, atol=tol, rtol=tol)
+        assert int(ours.num_batches_tracked) == 2
+    x = torch.randn(2, 4, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(4, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda x, w, b: _InstanceBatchNormTrain.apply(x, w, b, 1e-3, 1e-5)[0], (x, w, bias)
+    )
+    # the network's unit takes the fused path in training, and gives the composed unit's numbers
+    unit = NormActConv(4, 3, 1e-3).double().train()
+    calls = []
+    fn = _InstanceBatchNormTrain.apply
+
+    def spy(*args):
+        calls.append(1)
+        return fn(*args)
+
+    _InstanceBatchNormTrain.apply = spy
+    try:
+        out = unit(x, None)
+    finally:
+        _InstanceBatchNormTrain.apply = fn
+    assert calls == [1]
+    composed = unit.conv(
+        F.relu(F.batch_norm(F.instance_norm(x, eps=1e-3), None, None, unit.bn.weight, unit.bn.bias, True))
+    )
+    torch.testing.assert_close(out, composed, atol=1e-12, rtol=0)
+
+
 def _masked_norm_reference(x, w, eps, dims):
     """The masked norm as plain autograd ops (what the fused functions replace)."""
     cnt = w.sum(dims, keepdim=True).clamp_min(1.0)

@@ -213,6 +213,90 @@ class _BatchNormTrain(torch.autograd.Function):
         return dx, dw, db, None
 
 
+class _InstanceBatchNormTrain(torch.autograd.Function):
+    """``BN(IN(x))`` in training mode for an unmasked :math:`(B, C, N)`: the statistics once, one pass.
+
+    The network's unit is ``IN → BN → ReLU → Conv``. An instance-normalised row
+    ``x̂ = (x − μ) r`` (``r = (v + ε_IN)^{-1/2}``) has mean 0 and variance ``q = v r²``, so the
+    batch norm that follows sees the batch mean 0 and the biased batch variance
+    ``σ² = mean_B(q)`` per channel without a pass over ``x̂``:
+    ``y = γ s r (x − μ) + β`` with ``s = (σ² + ε_BN)^{-1/2}``, one eval-mode ``batch_norm``
+    pass over ``x`` with per-row statistics. The backward is that of the composition, in closed
+    form: with ``w = γ s``, ``G1 = Σ_N g``, ``G2 = Σ_N g x̂`` and ``P = Σ_B G2 / (B N)``,
+    ``dx = w r (g − G1/N − x̂ (G2/N + s² P (1 − q)))``, ``dγ = s Σ_B G2``, ``dβ = Σ_B G1``:
+    torch's ``native_batch_norm_backward`` on the ``(1, B C, N)`` view gives the instance-norm
+    part (and ``G1``, ``G2`` as its weight and bias gradients), one ``addcmul`` the rest.
+
+    Written here since no torch op fuses the two: composed, the pair took two sets of
+    statistics, wrote and saved ``x̂`` (1.6 MB per unit at ``(8, 128, 400)``, 48 units a step)
+    and ran two backward passes. The same numbers as ``F.batch_norm(F.instance_norm(x))`` in
+    training mode up to rounding (tests: float64, gradcheck). The mean and variance come from
+    the raw moments as in :class:`_BatchNormTrain` (the centred two-pass variance where
+    ``mean² > 100 var``). Returns ``y`` and ``σ²`` :math:`(C,)` for the running variance (the
+    running mean's batch value is 0). First-order gradients only.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor | None, bias: Tensor | None, in_eps: float, bn_eps: float):  # type: ignore[override]
+        b, c, n = x.shape
+        mean = x.sum(-1).div_(n)
+        var = torch.linalg.vector_norm(x, dim=-1).square_().div_(n).sub_(mean.square())
+        if bool((mean.square() > _RAW_MOMENT_MAX_RATIO * var).any()):
+            var = torch.linalg.vector_norm(x - mean.unsqueeze(-1), dim=-1).square_().div_(n)
+        rstd = (var + in_eps).rsqrt()
+        q = var * rstd.square()
+        bvar = q.mean(0)
+        s = (bvar + bn_eps).rsqrt()
+        scale = s if weight is None else weight * s
+        shift = None if bias is None else bias.repeat(b)
+        flat = x.reshape(1, b * c, n)
+        y = F.batch_norm(flat, mean.reshape(-1), var.reshape(-1), scale.repeat(b), shift, False, 0.0, in_eps)
+        ctx.save_for_backward(x, weight, mean, rstd, q, s)
+        ctx.in_eps = in_eps
+        ctx.mark_non_differentiable(bvar)
+        return y.reshape(b, c, n), bvar
+
+    @staticmethod
+    def backward(ctx, g: Tensor, *_: Tensor):  # type: ignore[override]
+        x, weight, mean, rstd, q, s = ctx.saved_tensors
+        b, c, n = x.shape
+        w = s if weight is None else weight * s
+        dx, g2, g1 = torch.ops.aten.native_batch_norm_backward(
+            g.reshape(1, b * c, n),
+            x.reshape(1, b * c, n),
+            w.repeat(b),
+            None,
+            None,
+            mean.reshape(-1),
+            rstd.reshape(-1),
+            True,
+            ctx.in_eps,
+            [True, True, True],
+        )
+        g2, g1 = g2.reshape(b, c), g1.reshape(b, c)
+        # the batch norm's dependence on every row's variance: −w r² s² P (1 − q) (x − μ)
+        e = (w * s.square() * g2.sum(0) / (b * n)) * rstd.square() * (q - 1)
+        dx = dx.reshape(b, c, n).addcmul_(x, e.unsqueeze(-1)).sub_((e * mean).unsqueeze(-1))
+        need = ctx.needs_input_grad
+        dweight = s * g2.sum(0) if need[1] else None
+        dbias = g1.sum(0) if need[2] else None
+        return dx, dweight, dbias, None, None
+
+
+def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float) -> Tensor:
+    """``bn(instance_norm(x))`` for an unmasked :math:`(B, C, N)` with ``bn`` in training mode.
+
+    Fused on the CPU where the gradient is needed (:class:`_InstanceBatchNormTrain`, updating
+    ``bn``'s running statistics as ``BatchNorm1d`` would), composed elsewhere.
+    """
+    if not (bn.training and x.shape[-1] > 1 and _raw_moment_norm_ok(x)):
+        return bn(instance_norm(x, None, in_eps))
+    b, _, n = x.shape
+    y, bvar = _InstanceBatchNormTrain.apply(x, bn.weight, bn.bias, in_eps, bn.eps)
+    bn.update_running(torch.zeros_like(bvar), bvar, float(b * n))
+    return y
+
+
 def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> Tensor:
     """``weight · IN(x) + bias`` per channel, for an unmasked :math:`(B, C, N)`, ``N > 1``.
 
@@ -276,12 +360,19 @@ class MaskedBatchNorm(nn.BatchNorm1d):
                 bias = self.bias if self.affine else torch.zeros_like(ones)
                 y, mean, var = _MaskedBatchNorm.apply(x, w, weight, bias, self.eps)
             cnt = w.sum()
-        if self.track_running_stats and self.running_mean is not None and self.running_var is not None:
-            with torch.no_grad():
-                assert self.num_batches_tracked is not None
-                self.num_batches_tracked += 1
-                mom = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                unbiased = var * cnt / (cnt - 1).clamp_min(1.0)
-                self.running_mean.lerp_(mean.to(self.running_mean.dtype), mom)
-                self.running_var.lerp_(unbiased.to(self.running_var.dtype), mom)
+        self.update_running(mean, var, cnt)
         return y
+
+    def update_running(self, mean: Tensor, var: Tensor, cnt: Tensor | float) -> None:
+        """Move the running statistics towards a batch's ``mean`` and biased ``var`` :math:`(C,)`
+        over ``cnt`` rows, as ``BatchNorm1d`` does (unbiased variance, momentum or cumulative)."""
+        if not (self.track_running_stats and self.running_mean is not None and self.running_var is not None):
+            return
+        with torch.no_grad():
+            assert self.num_batches_tracked is not None
+            self.num_batches_tracked += 1
+            mom = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+            cnt = torch.as_tensor(cnt, dtype=var.dtype)
+            unbiased = var * cnt / (cnt - 1).clamp_min(1.0)
+            self.running_mean.lerp_(mean.to(self.running_mean.dtype), mom)
+            self.running_var.lerp_(unbiased.to(self.running_var.dtype), mom)
