@@ -245,6 +245,18 @@ def test_laplacian_matrix_stores_its_diagonal_and_matches_scipy():
     torch.testing.assert_close(lap.matvec(x), dense @ x)
 
 
+def test_sorted_unique_keys_equal_torch_unique():
+    # the CPU graph's key merge (one numpy sort of keys packed with their positions) gives
+    # torch.unique's keys and inverse, also where the packed keys would not fit (torch's path)
+    from lmc_kornia.graph.laplacian import _sorted_unique
+
+    gen = torch.Generator().manual_seed(0)
+    for n, high in ((1, 5), (2, 1), (1000, 50), (38000, 2000 * 2000), (5000, 2**50)):
+        keys = torch.randint(0, high, (n,), generator=gen)
+        ours, ref = _sorted_unique(keys), torch.unique(keys, sorted=True, return_inverse=True)
+        assert torch.equal(ours[0], ref[0]) and torch.equal(ours[1], ref[1])
+
+
 def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monkeypatch):
     import lmc_kornia.graph.eigensolver as graph
 

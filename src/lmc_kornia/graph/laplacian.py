@@ -41,6 +41,29 @@ def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
         return torch.sparse_csr_tensor(crow, col, values, (size, size), check_invariants=False)
 
 
+def _sorted_unique(keys: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.unique(keys, sorted=True, return_inverse=True)`` of non-negative int64 keys.
+
+    On the CPU by one numpy sort of the keys packed with their positions (``key << b | i``):
+    numpy's SIMD sort of int64 is ~4x faster than ``torch.sort`` on 2 cores (0.24 against
+    0.94 ms for the 38,000 keys of a 2000-match graph), and the unique keys and the inverse
+    follow in linear passes. ``torch.unique`` elsewhere, and where the packed keys would not fit
+    in 63 bits.
+    """
+    n = keys.numel()
+    bits = max(1, (n - 1).bit_length())
+    if keys.device.type != "cpu" or n == 0 or int(keys.max()) >= 1 << (63 - bits):
+        return torch.unique(keys, sorted=True, return_inverse=True)
+    packed = np.sort((keys.numpy() << bits) | np.arange(n, dtype=np.int64))
+    sorted_keys = packed >> bits
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    inverse = np.empty(n, dtype=np.int64)
+    inverse[packed & ((1 << bits) - 1)] = np.cumsum(first) - 1
+    return torch.from_numpy(sorted_keys[first]), torch.from_numpy(inverse)
+
+
 @dataclass
 class GraphLaplacian:
     """A batch of sparse graph Laplacians ``L = diag(r) − Â`` (block-diagonal storage).
@@ -166,7 +189,7 @@ def graph_laplacian(
     # weights (self loops, and empty slots, which point at the node itself) land on the diagonal.
     diag_ids = torch.arange(bn, device=dev)
     keys = torch.cat([rows * bn + cols, cols * bn + rows, diag_ids * (bn + 1)])
-    ukeys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    ukeys, inverse = _sorted_unique(keys)
     a = torch.zeros(ukeys.numel(), dtype=dtype, device=dev).index_add_(
         0, inverse, torch.cat([vals, vals, torch.zeros(bn, dtype=dtype, device=dev)])
     )
