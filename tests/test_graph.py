@@ -251,7 +251,7 @@ def test_sorted_unique_keys_equal_torch_unique():
     from lmc_kornia.graph.laplacian import _sorted_unique
 
     gen = torch.Generator().manual_seed(0)
-    for n, high in ((1, 5), (2, 1), (1000, 50), (38000, 2000 * 2000), (5000, 2**50)):
+    for n, high in ((1, 5), (2, 1), (1000, 50), (38000, 2000 * 2000), (5000, 2**50), (5000, 2**62)):
         keys = torch.randint(0, high, (n,), generator=gen)
         ours, ref = _sorted_unique(keys), torch.unique(keys, sorted=True, return_inverse=True)
         assert torch.equal(ours[0], ref[0]) and torch.equal(ours[1], ref[1])
