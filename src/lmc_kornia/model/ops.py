@@ -256,7 +256,8 @@ class _InstanceBatchNormTrain(torch.autograd.Function):
         ctx.save_for_backward(x, weight, mean, rstd, q, s)
         ctx.in_eps = in_eps
         ctx.mark_non_differentiable(bvar)
-        return y.reshape(b, c, n), bvar
+        # not a view for autograd: the unit's ReLU may then run in place on it (its backward needs x)
+        return torch.ops.aten._unsafe_view(y, (b, c, n)), bvar
 
     @staticmethod
     def backward(ctx, g: Tensor, *_: Tensor):  # type: ignore[override]
