@@ -111,6 +111,43 @@ def test_eta_receives_gradients_and_training_step_is_finite(device):
     assert all(p.grad is not None and p.grad.abs().item() > 0 for p in etas)
 
 
+@pytest.mark.parametrize("train", [True, False])
+def test_biases_that_cancel_are_left_out_exactly(train):
+    # ContextNorm's first convolution feeds an instance norm and the clustering's pooling
+    # convolution a softmax over N: their biases change nothing, so they are not added (and
+    # frozen). Applying them, with large random values, must give the same logits
+    from lmc_kornia.model.ops import Conv1x1
+
+    torch.manual_seed(0)
+    net = LMCNet().double().train(train)
+    cancelling = [m for m in net.modules() if isinstance(m, Conv1x1) and m.bias_cancels]
+    assert len(cancelling) == 21  # 4 blocks x (2 ContextNorm + 2 CR-Layer filters + 1 clustering) + input
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, Conv1x1):
+                m.bias.normal_(0.0, 3.0)
+    assert all(not m.bias.requires_grad for m in cancelling)
+    assert all(
+        k in net.state_dict() for k in ("blocks.0.cn0.unit1.conv.bias", "blocks.0.cluster.down.conv.bias")
+    )
+    xs = torch.rand(2, 300, 4, dtype=torch.float64)
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[1, 220:] = False
+    # the eigenpairs once (a solve to 1e-6 may round into another number of rounds between calls)
+    eig = laplacian_eigs(xs, 32)
+    eig_masked = laplacian_eigs(xs, 32, mask=mask)
+    out = {}
+    for applied in (False, True):
+        for m in cancelling:
+            m.bias_cancels = not applied
+        out[applied] = [
+            net(xs, eigvals=eig[0], eigvecs=eig[1]),
+            net(xs, eigvals=eig_masked[0], eigvecs=eig_masked[1], mask=mask),
+        ]
+    for a, b in zip(out[False], out[True]):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
 def test_cr_and_lc_layers_gradcheck():
     torch.manual_seed(0)
     xs = torch.rand(1, 20, 4, dtype=torch.float64)

@@ -46,13 +46,18 @@ def _add_residual(y: Tensor, x: Tensor) -> Tensor:
 
 
 class NormActConv(nn.Module):
-    """``[IN] → BN → ReLU → Conv1x1``, the unit every block of the reference is made of."""
+    """``[IN] → BN → ReLU → Conv1x1``, the unit every block of the reference is made of.
 
-    def __init__(self, c_in: int, c_out: int, in_eps: float | None) -> None:
+    ``bias_cancels``: the consumer of the output removes each channel's constant over N (the
+    next unit's instance norm, a softmax over N), so the convolution's bias is left out
+    (:class:`~lmc_kornia.model.ops.Conv1x1`).
+    """
+
+    def __init__(self, c_in: int, c_out: int, in_eps: float | None, bias_cancels: bool = False) -> None:
         super().__init__()
         self.in_eps = in_eps
         self.bn = MaskedBatchNorm(c_in)
-        self.conv = Conv1x1(c_in, c_out)
+        self.conv = Conv1x1(c_in, c_out, bias_cancels)
 
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
         bn = self.bn
@@ -80,7 +85,8 @@ class ContextNorm(nn.Module):
 
     def __init__(self, channels: int = 128, in_eps: float = 1e-3, residual: bool = True) -> None:
         super().__init__()
-        self.unit1 = NormActConv(channels, channels, in_eps)
+        # unit1's bias cancels in unit2's instance norm
+        self.unit1 = NormActConv(channels, channels, in_eps, bias_cancels=True)
         self.unit2 = NormActConv(channels, channels, in_eps)
         self.residual = residual
 
@@ -251,7 +257,7 @@ class ClusterLayer(nn.Module):
 
     def __init__(self, channels: int = 128, clusters: int = 128) -> None:
         super().__init__()
-        self.down = NormActConv(channels, clusters, 1e-3)
+        self.down = NormActConv(channels, clusters, 1e-3, bias_cancels=True)  # softmax over N
         self.filter = OrderAwareFilter(channels, clusters)
         self.up = NormActConv(channels, clusters, 1e-3)
 

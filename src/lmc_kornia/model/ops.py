@@ -63,13 +63,25 @@ def pointwise(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
 
 
 class Conv1x1(nn.Conv1d):
-    """``nn.Conv1d(c_in, c_out, 1)`` (same parameters and state dict) run by :func:`pointwise`."""
+    """``nn.Conv1d(c_in, c_out, 1)`` (same parameters and state dict) run by :func:`pointwise`.
 
-    def __init__(self, c_in: int, c_out: int) -> None:
+    ``bias_cancels``: what consumes the output removes every channel's constant over the N
+    correspondences (an instance norm, or a softmax over N), so the bias has no effect on
+    anything downstream and its gradient is exactly 0. It is then not added (a broadcast copy
+    of the output's size in the forward and a reduction in the backward less: ~2 % of a
+    training step for the network's 21 such convolutions) and frozen, as the LC-Layer's
+    bottleneck bias is; it stays in the state dict (the authors' layout).
+    """
+
+    def __init__(self, c_in: int, c_out: int, bias_cancels: bool = False) -> None:
         super().__init__(c_in, c_out, 1)
+        self.bias_cancels = bias_cancels
+        if bias_cancels:
+            assert self.bias is not None
+            self.bias.requires_grad_(False)
 
     def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
-        return pointwise(x, self.weight, self.bias)
+        return pointwise(x, self.weight, None if self.bias_cancels else self.bias)
 
 
 class _MaskedInstanceNorm(torch.autograd.Function):
