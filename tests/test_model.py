@@ -441,6 +441,51 @@ def test_fused_instance_then_batch_norm_equals_the_composition(dtype):
     torch.testing.assert_close(out, composed, atol=1e-12, rtol=0)
 
 
+def test_fused_masked_instance_then_batch_norm_equals_the_composition():
+    # the padded-batch version: statistics over real rows only (an item with none included),
+    # padding rows 0, the same output, gradients and running statistics as the masked instance
+    # norm and batch norm composed, and gradchecked
+    from lmc_kornia.model.ops import (
+        MaskedBatchNorm,
+        _MaskedInstanceBatchNorm,
+        instance_batch_norm,
+        instance_norm,
+    )
+
+    torch.manual_seed(0)
+    x = torch.randn(4, 5, 60, dtype=torch.float64) * 2 + torch.randn(4, 5, 1, dtype=torch.float64)
+    x.requires_grad_()
+    mask = torch.ones(4, 60, dtype=torch.bool)
+    mask[1, 35:] = False
+    mask[2] = False  # an item without real rows
+    mask[3, 1::2] = False
+    g = torch.randn(4, 5, 60, dtype=torch.float64)
+    ours, ref = MaskedBatchNorm(5).double().train(), MaskedBatchNorm(5).double().train()
+    with torch.no_grad():
+        ours.weight.uniform_(0.5, 2.0)
+        ours.bias.uniform_(-1.0, 1.0)
+        ref.load_state_dict(ours.state_dict())
+    for _ in range(2):
+        y = instance_batch_norm(x, ours, 1e-3, mask)
+        y_ref = ref(instance_norm(x, mask, 1e-3), mask)
+    torch.testing.assert_close(y, y_ref, atol=1e-12, rtol=0)
+    assert (y[~mask[:, None, :].expand_as(y)] == 0).all()
+    grads = torch.autograd.grad(y, (x, ours.weight, ours.bias), g)
+    grads_ref = torch.autograd.grad(y_ref, (x, ref.weight, ref.bias), g)
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    torch.testing.assert_close(ours.running_mean, ref.running_mean, atol=1e-14, rtol=0)
+    torch.testing.assert_close(ours.running_var, ref.running_var, atol=1e-14, rtol=0)
+    w = mask[:, None, :].double()
+    xs = x[:, :, :12].detach().requires_grad_()
+    gamma = torch.rand(5, dtype=torch.float64, requires_grad=True)
+    beta = torch.randn(5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda t, a, b: _MaskedInstanceBatchNorm.apply(t, w[:, :, :12], a, b, 1e-3, 1e-5)[0],
+        (xs, gamma, beta),
+    )
+
+
 def _masked_norm_reference(x, w, eps, dims):
     """The masked norm as plain autograd ops (what the fused functions replace)."""
     cnt = w.sum(dims, keepdim=True).clamp_min(1.0)

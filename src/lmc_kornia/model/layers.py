@@ -66,8 +66,8 @@ class NormActConv(nn.Module):
             weight, bias = bn.eval_affine()
             y = instance_norm_affine(x, weight.to(x.dtype), bias.to(x.dtype), self.in_eps)
             return self.conv(F.relu(y, inplace=True))
-        if self.in_eps is not None and mask is None and bn.training:
-            return self.conv(F.relu(instance_batch_norm(x, bn, self.in_eps), inplace=True))
+        if self.in_eps is not None and bn.training:
+            return self.conv(F.relu(instance_batch_norm(x, bn, self.in_eps, mask), inplace=True))
         if self.in_eps is not None:
             x = instance_norm(x, mask, self.in_eps)
         return self.conv(F.relu(bn(x, mask)))

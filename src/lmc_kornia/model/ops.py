@@ -298,12 +298,70 @@ class _InstanceBatchNormTrain(torch.autograd.Function):
         return dx, dweight, dbias, None, None
 
 
-def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float) -> Tensor:
-    """``bn(instance_norm(x))`` for an unmasked :math:`(B, C, N)` with ``bn`` in training mode.
+class _MaskedInstanceBatchNorm(torch.autograd.Function):
+    """``BN(IN(x))`` in training mode over the real rows of a padded :math:`(B, C, N)` batch.
 
-    Fused on the CPU where the gradient is needed (:class:`_InstanceBatchNormTrain`, updating
-    ``bn``'s running statistics as ``BatchNorm1d`` would), composed elsewhere.
+    :class:`_InstanceBatchNormTrain` with weights ``w`` (1 on real rows): the instance norm's
+    statistics over each item's ``n_b`` real rows, ``x̂ = w (x − μ) r``; the batch norm's mean
+    over all real rows is 0 and its biased variance ``σ² = Σ_B n_b q / Σ_B n_b`` with
+    ``q = v r²``; ``y = w (γ s x̂ + β)``, 0 on padding rows. Backward, with ``G1 = Σ_N w g``,
+    ``G2 = Σ_N g x̂`` and ``P = Σ_B G2 / Σ_B n_b``:
+    ``dx = w r γ s (g − G1/n_b − x̂ (G2/n_b + s² P (1 − q)))``, ``dγ = s Σ_B G2``,
+    ``dβ = Σ_B G1``. One saved tensor (``x̂``) and about half the passes over memory of the
+    masked instance norm and batch norm composed (:class:`_MaskedInstanceNorm`,
+    :class:`_MaskedBatchNorm`), which a padded training batch (real pairs of different sizes)
+    runs 48 times a step. Returns ``y`` and ``σ²`` :math:`(C,)`.
     """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, weight: Tensor, bias: Tensor, in_eps: float, bn_eps: float):  # type: ignore[override]
+        cnt = w.sum(-1, keepdim=True).clamp_min(1.0)  # (B, 1, 1)
+        mean = torch.bmm(x, w.transpose(1, 2)) / cnt  # (B, C, 1)
+        xhat = (x - mean).mul_(w)
+        var = torch.linalg.vector_norm(xhat, dim=-1, keepdim=True).square_().div_(cnt)
+        rstd = (var + in_eps).rsqrt_()
+        xhat.mul_(rstd)
+        q = var * rstd.square()
+        rows = w.sum(-1, keepdim=True)  # (B, 1, 1): 0 for an item without real rows
+        total = rows.sum().clamp_min(1.0)
+        bvar = (q * rows).sum(0, keepdim=True).div_(total)  # (1, C, 1)
+        s = (bvar + bn_eps).rsqrt()
+        y = torch.addcmul(bias.view(1, -1, 1) * w, xhat, weight.view(1, -1, 1) * s)
+        ctx.save_for_backward(xhat, w, cnt, rstd, q, s, weight, total)
+        ctx.mark_non_differentiable(bvar)
+        return y, bvar.reshape(-1)
+
+    @staticmethod
+    def backward(ctx, g: Tensor, *_: Tensor):  # type: ignore[override]
+        xhat, w, cnt, rstd, q, s, weight, total = ctx.saved_tensors
+        g1 = torch.bmm(g, w.transpose(1, 2))  # (B, C, 1): over real rows only
+        g2 = (g * xhat).sum(-1, keepdim=True)  # x̂ is 0 on padding rows
+        p = g2.sum(0, keepdim=True) / total
+        k = g2 / cnt + s.square() * p * (1 - q)
+        dx = torch.addcmul(g - g1 / cnt, xhat, k, value=-1.0).mul_(w).mul_(weight.view(1, -1, 1) * s * rstd)
+        need = ctx.needs_input_grad
+        dweight = (s * g2.sum(0, keepdim=True)).reshape(-1) if need[2] else None
+        dbias = g1.sum(0).reshape(-1) if need[3] else None
+        return dx, None, dweight, dbias, None, None
+
+
+def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float, mask: Tensor | None = None) -> Tensor:
+    """``bn(instance_norm(x, mask), mask)`` for :math:`(B, C, N)` with ``bn`` in training mode.
+
+    One fused function that updates ``bn``'s running statistics as ``BatchNorm1d`` would:
+    :class:`_InstanceBatchNormTrain` for an unmasked batch on the CPU, where the gradient of a
+    padded batch's norms is needed :class:`_MaskedInstanceBatchNorm` (any device, in float32
+    under autocast like the masked norms it replaces); elsewhere the two norms composed.
+    """
+    if mask is not None and not bool(mask.all()):
+        if not (bn.training and bn.affine and x.shape[-1] > 1):
+            return bn(instance_norm(x, mask, in_eps), mask)
+        with full_precision(x.device):
+            x = widen(x)
+            w = mask[:, None, :].to(x.dtype)
+            y, bvar = _MaskedInstanceBatchNorm.apply(x, w, bn.weight, bn.bias, in_eps, bn.eps)
+        bn.update_running(torch.zeros_like(bvar), bvar, w.sum())
+        return y
     if not (bn.training and x.shape[-1] > 1 and _raw_moment_norm_ok(x)):
         return bn(instance_norm(x, None, in_eps))
     b, _, n = x.shape
