@@ -5,9 +5,11 @@ oneDNN's 1x1 convolution swings 3-5x with N where MKL's batched GEMM is steady
 (:func:`pointwise`), torch's instance norm has no mask and the training-mode statistics of its
 batch and instance norms are a slow Welford pass (:func:`instance_norm`,
 :func:`instance_norm_affine`, :class:`_BatchNormTrain`: the default training step 1.06x faster),
-and masked norms made of autograd elementwise ops doubled a padded training step
-(:class:`MaskedBatchNorm`). Each gives
-the same numbers as the torch composition it replaces (tests compare them, gradcheck in float64).
+masked norms made of autograd elementwise ops doubled a padded training step
+(:class:`MaskedBatchNorm`), and a training unit's instance norm and batch norm, composed, took
+two sets of statistics and saved an extra tensor (:func:`instance_batch_norm`: one fused
+function, the step 1.05-1.075x faster). Each gives the same numbers as the torch composition it
+replaces (tests compare them, gradcheck in float64).
 """
 
 from __future__ import annotations
