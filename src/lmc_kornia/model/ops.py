@@ -70,9 +70,10 @@ class Conv1x1(nn.Conv1d):
     ``bias_cancels``: what consumes the output removes every channel's constant over the N
     correspondences (an instance norm, or a softmax over N), so the bias has no effect on
     anything downstream and its gradient is exactly 0. It is then not added (a broadcast copy
-    of the output's size in the forward and a reduction in the backward less: ~2 % of a
-    training step for the network's 21 such convolutions) and frozen, as the LC-Layer's
-    bottleneck bias is; it stays in the state dict (the authors' layout).
+    of the output's size in the forward and a reduction in the backward less, ~1.4 % of a
+    training step for the network's 21 such convolutions by their cost in isolation; within the
+    VM's noise when the step was measured) and frozen, as the LC-Layer's bottleneck bias is;
+    it stays in the state dict (the authors' layout).
     """
 
     def __init__(self, c_in: int, c_out: int, bias_cancels: bool = False) -> None:
@@ -351,9 +352,9 @@ def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float, mask: Ten
     """``bn(instance_norm(x, mask), mask)`` for :math:`(B, C, N)` with ``bn`` in training mode.
 
     One fused function that updates ``bn``'s running statistics as ``BatchNorm1d`` would:
-    :class:`_InstanceBatchNormTrain` for an unmasked batch on the CPU, where the gradient of a
-    padded batch's norms is needed :class:`_MaskedInstanceBatchNorm` (any device, in float32
-    under autocast like the masked norms it replaces); elsewhere the two norms composed.
+    :class:`_InstanceBatchNormTrain` for an unmasked batch on the CPU,
+    :class:`_MaskedInstanceBatchNorm` for a padded batch (any device; in float32 under
+    autocast, like the masked norms it replaces); elsewhere the two norms composed.
     """
     if mask is not None and not bool(mask.all()):
         if not (bn.training and bn.affine and x.shape[-1] > 1):
