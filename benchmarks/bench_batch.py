@@ -4,7 +4,8 @@
    ``torch.inference_mode``) on ``--pairs`` synthetic pairs of N matches each, once as one call
    with ``batch_indexes`` (one padded batch: one batched eigen-solve, one network forward) and
    once as that many single calls, timed in turns over ``--repeat`` rounds. Reported: median
-   seconds of each, pairs/s and their ratio (goal: batched faster per pair).
+   seconds of each, pairs/s and their ratio (goal: batched faster per pair), and the ratio of
+   every round (the VM's phases change within a run; a round's two timings share one).
 2. **Time and memory against N** (``--sizes``): one pair per call, in a fresh subprocess per N
    so that the peak resident memory (``ru_maxrss``) is that of the call alone: median latency
    (ms) and the peak memory above the process's footprint after importing and loading the
@@ -87,6 +88,8 @@ def batched_vs_single(count: int, n: int, repeat: int) -> dict:
         "s": {k: round(v, 4) for k, v in med.items()},
         "pairs_per_s": {k: round(count / v, 2) for k, v in med.items()},
         "batched_speedup_per_pair": round(med["single"] / med["batched"], 2),
+        # the two alternate within each round, so a round's ratio sees one phase of the VM
+        "speedup_per_round": [round(s / b, 2) for b, s in zip(times["batched"], times["single"])],
         "max_abs_logit_diff_batched_vs_single": float((one - alone).abs().max()),
     }
 
@@ -125,7 +128,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--pairs", type=int, default=16)
     ap.add_argument("--n", type=int, default=2000)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--sizes", type=int, nargs="*", default=[500, 1000, 2000, 4000, 8000])
     ap.add_argument("--one-size", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
