@@ -379,6 +379,56 @@ def test_locked_pairs_give_the_dense_eigenpairs_in_a_batch(monkeypatch):
     assert (lam[:, 1:] >= lam[:, :-1]).all()
 
 
+@pytest.mark.parametrize("width_cut", [True, False])
+def test_first_round_rayleigh_ritz_is_left_out_only_where_the_cut_follows_the_block_width(
+    monkeypatch, width_cut
+):
+    # k_e = 48 (72 columns) at N = 600: the first cut 1.5 * 72 / 600 = 0.18 λ_max follows the
+    # block's width, and a Cholesky QR stands in for the first round's Rayleigh-Ritz step; with
+    # the cut at its floor (1.5 p / n below 0.1) the step runs. Both give the dense eigenpairs.
+    import lmc_kornia.graph.eigensolver as graph
+    from lmc_kornia.data import SyntheticConfig, sample_pair
+
+    if not width_cut:
+        monkeypatch.setattr(graph, "_FIRST_CUT_PER_COLUMN", 0.1)
+    calls: list[str] = []
+    for name in ("_chebyshev_filter", "_ritz_coefficients"):
+        func = getattr(graph, name)
+
+        def spy(*args, _func=func, _name=name):
+            calls.append(_name)
+            return _func(*args)
+
+        monkeypatch.setattr(graph, name, spy)
+    cfg = SyntheticConfig(n_range=(600, 600))
+    xs = torch.stack([torch.from_numpy(sample_pair(s, cfg)["xs"]) for s in (5, 6)])
+    lap = graph_laplacian(xs.double(), dtype=torch.float64)
+    lam, u = laplacian_eigenpairs(lap, 48, method="chebyshev")
+    # the first round filters twice; every later round filters once and ends in Rayleigh-Ritz
+    assert calls[:2] == ["_chebyshev_filter", "_chebyshev_filter"]
+    assert calls[2] == ("_chebyshev_filter" if width_cut else "_ritz_coefficients")
+    assert calls.count("_ritz_coefficients") == calls.count("_chebyshev_filter") - (2 if width_cut else 1)
+    lam_d, u_d = laplacian_eigenpairs(lap, 48, method="dense")
+    torch.testing.assert_close(lam, lam_d, atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u), _projector(u_d), atol=1e-5, rtol=0)
+    eye = torch.eye(48, dtype=torch.float64).expand(2, 48, 48)
+    torch.testing.assert_close(u.transpose(1, 2) @ u, eye, atol=1e-10, rtol=0)
+
+
+def test_cholesky_qr_is_an_orthonormal_basis_of_the_span():
+    import lmc_kornia.graph.eigensolver as graph
+
+    y = torch.randn(2, 500, 40, dtype=torch.float64) @ torch.randn(2, 40, 40, dtype=torch.float64)
+    y[1] *= 1e3  # column scales of a filtered block
+    q = graph._cholesky_qr(y)
+    eye = torch.eye(40, dtype=torch.float64).expand(2, 40, 40)
+    torch.testing.assert_close(q.transpose(1, 2) @ q, eye, atol=1e-10, rtol=0)
+    # the same span: y = Q (Qᵀ y)
+    torch.testing.assert_close(q @ (q.transpose(1, 2) @ y), y, atol=1e-8 * float(y.abs().max()), rtol=0)
+    y[0, :, 3] = y[0, :, 2]  # singular: no basis
+    assert graph._cholesky_qr(y) is None
+
+
 def test_locality_order_is_a_per_item_relabelling_with_a_narrow_band():
     # P L Pᵀ of every item, its diagonal, mask and kNN lists relabelled alike, the padding rows
     # kept in their item's block; the band of a random-order graph narrows several times

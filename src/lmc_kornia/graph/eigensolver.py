@@ -7,11 +7,13 @@ products with an ``N x p`` block), unlike a dense ``eigh``. What makes it fast: 
 Lanczos estimate of ``λ_max`` (Gershgorin overestimates it by ~50 %, which would widen the damped
 interval), one fused sparse ``addmm`` per polynomial degree on a CSR matrix with int32 indices
 and its diagonal stored, the filter in float32 and rescaled only as often as its growth requires,
-a first round that filters the random block twice at a cut that follows the block's width, a
-Rayleigh-Ritz step that whitens the block with its Gram matrix's Cholesky factor instead of a QR,
-locking of converged pairs, and on the CPU, for large blocks, the nodes in reverse Cuthill-McKee
-order (the filter's sparse products then read their block from cache). Small graphs (a few
-hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then faster.
+a first round that filters the random block twice at a cut that follows the block's width (and,
+where it does, ends in a Cholesky QR instead of a Rayleigh-Ritz step), a Rayleigh-Ritz step that
+whitens the block with its Gram matrix's Cholesky factor instead of a QR and forms only the Ritz
+vectors it needs, locking of converged pairs, and on the CPU, for large blocks, the nodes in
+reverse Cuthill-McKee order (the filter's sparse products then read their block from cache).
+Small graphs (a few hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then
+faster.
 ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as ``method="scipy"`` for
 comparison; see ``benchmarks/`` for the measurements.
 """
@@ -62,21 +64,23 @@ def _scaled_gram(y: Tensor) -> tuple[Tensor, Tensor]:
     return scale, gram * scale.unsqueeze(1) * scale.unsqueeze(2)
 
 
-def _rayleigh_ritz(
-    lap: GraphLaplacian, y: Tensor, with_lx: bool = True
-) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
+def _ritz_coefficients(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Rayleigh-Ritz of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`, in factored form.
 
-    Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``: it is only
-    needed for residuals, and costs an ``N x p x p`` product). The projection ``Wᵀ yᵀ L y W``
-    uses a whitening ``W`` of ``S = yᵀy`` (no ``N x p`` factorisation), with ``D`` the inverse
-    column norms and ``S' = D S D``: ``W = D R^{-T}`` from the Cholesky factor ``S' = R Rᵀ``
-    where its pivots show the block well conditioned (``1 / min R_ii² <= 1e6``: every round but
-    the first, from a random block), else ``W = D V Λ^{-1/2}`` from ``S' = V Λ Vᵀ`` where
-    ``cond(S') <= 1e8``. The Cholesky factor costs a fifteenth of that ``eigh`` (0.1 against
-    1.4 ms at p = 192). A block too ill-conditioned for both takes a Householder QR first. That
-    happens when p is large next to N: e.g. once per solve of a training batch of 8 x 250
-    matches at k_e = 32, never at 400 or 600, nor in LMF at N = 2000.
+    Returns ``(θ, Y, LY, V)``: Ritz values :math:`(B, p)` ascending, a basis ``Y`` of the span and
+    ``LY`` (both :math:`(B, N, p)`) and coefficients ``V`` :math:`(B, p, p)`, so the Ritz vectors
+    are ``X = Y V`` (orthonormal) and ``LX = LY V``. Factored, because a caller often needs only
+    some of the columns (the wanted pairs of a round that converges): each of the two products
+    is an ``N x p x p`` GEMM, a fifth of a Rayleigh-Ritz step at ``p = 192``. The projection
+    ``Wᵀ yᵀ L y W`` uses a whitening ``W`` of ``S = yᵀy`` (no ``N x p`` factorisation), with ``D``
+    the inverse column norms and ``S' = D S D``: ``W = D R^{-T}`` from the Cholesky factor
+    ``S' = R Rᵀ`` where its pivots show the block well conditioned (``1 / min R_ii² <= 1e6``:
+    every round but the first, from a random block), else ``W = D V Λ^{-1/2}`` from
+    ``S' = V Λ Vᵀ`` where ``cond(S') <= 1e8``. The Cholesky factor costs a fifteenth of that
+    ``eigh`` (0.1 against 1.4 ms at p = 192). A block too ill-conditioned for both takes a
+    Householder QR first (``Y`` is then that ``Q``). That happens when p is large next to N:
+    e.g. once per solve of a training batch of 8 x 250 matches at k_e = 32, never at 400 or
+    600, nor in LMF at N = 2000.
     """
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
@@ -91,19 +95,30 @@ def _rayleigh_ritz(
         h = torch.linalg.solve_triangular(chol, h.transpose(1, 2), upper=False)
         theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
         v = scale.unsqueeze(2) * torch.linalg.solve_triangular(chol.transpose(1, 2), w, upper=True)
-        return theta, y @ v, ly @ v if with_lx else None
+        return theta, y, ly, v
     gram_vals, gram_vecs = torch.linalg.eigh(scaled)
     if bool((gram_vals[:, :1] * _GRAM_MAX_COND > gram_vals[:, -1:]).all()):
         white = scale.unsqueeze(2) * gram_vecs * gram_vals.rsqrt().unsqueeze(1)
         h = white.transpose(1, 2) @ (yt @ ly) @ white
         theta, w = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
-        v = white @ w
-        return theta, y @ v, ly @ v if with_lx else None
+        return theta, y, ly, white @ w
     q = torch.linalg.qr(y)[0].contiguous()  # LAPACK's Q is column-major: one copy, faster products
     lq = lap.matvec(q)
     h = q.transpose(1, 2) @ lq
     theta, v = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
-    return theta, q @ v, lq @ v if with_lx else None
+    return theta, q, lq, v
+
+
+def _rayleigh_ritz(
+    lap: GraphLaplacian, y: Tensor, with_lx: bool = True
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
+
+    Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``); see
+    :func:`_ritz_coefficients` for how.
+    """
+    theta, basis, lbasis, v = _ritz_coefficients(lap, y)
+    return theta, basis @ v, lbasis @ v if with_lx else None
 
 
 def lanczos_upper_bound(
@@ -199,12 +214,16 @@ _LOCK_BELOW = 0.12
 def _cholesky_qr(y: Tensor) -> Tensor | None:
     """An orthonormal basis of ``span(y)`` :math:`(B, N, p)` by Cholesky QR, or None if the
     (Jacobi-scaled) Gram matrix is numerically singular. Orthonormal to ~eps·cond(yᵀy): enough
-    to steer the next filter, not for Ritz vectors."""
+    to steer the next filter, not for Ritz vectors. ``Q = y D R^{-T}`` is formed by inverting the
+    ``p x p`` factor and one GEMM: the ``N x p`` triangular solve ran at two thirds of a GEMM's
+    speed (1.47 against 0.92 ms at 2000 x 192, float32)."""
     scale, scaled = _scaled_gram(y)
     chol, info = torch.linalg.cholesky_ex(scaled)
     if bool((info != 0).any()):
         return None
-    return torch.linalg.solve_triangular(chol.transpose(1, 2), y * scale.unsqueeze(1), upper=True, left=False)
+    eye = torch.eye(chol.shape[-1], dtype=chol.dtype, device=chol.device).expand_as(chol)
+    inv = torch.linalg.solve_triangular(chol.transpose(1, 2), eye, upper=True)
+    return y @ (scale.unsqueeze(2) * inv)
 
 
 @functools.lru_cache(maxsize=4)
@@ -327,9 +346,15 @@ def _subspace_iteration(
     and its residual is below ``_LOCK_BELOW`` times the tolerance. A last round that only
     fixes a few pairs then filters the rest: e.g. 20-30 of 48 columns at N = 2000, k_e = 32.
     The first round filters the random start block twice, with a Cholesky QR in between and
-    its cut at ``max(0.1, 1.5 p / n) λ_max``: LMF (k_e = 128, N = 2000) then needs two
-    Rayleigh-Ritz steps instead of three to five, and training batches' eigenpairs (k_e = 32,
-    8 x 200-600) come out more accurate (projector error 9e-8 against 1.1e-6) in less time.
+    its cut at ``max(0.1, 1.5 p / n) λ_max``: LMF (k_e = 128, N = 2000) then needs two rounds
+    instead of three to five, and training batches' eigenpairs (k_e = 32, 8 x 200-600)
+    come out more accurate (projector error 9e-8 against 1.1e-6) in less time. Where that cut
+    follows the block's width (``1.5 p / n >= 0.1`` in every item) the first round ends in a
+    second Cholesky QR, not a Rayleigh-Ritz step, and the next filter keeps the cut: LMF's
+    solve then takes one Rayleigh-Ritz step, and a training batch's none but the last (the
+    first one often took the Householder QR path there). A round that checks convergence
+    forms the Ritz vectors and residuals of the wanted pairs only, the other Ritz vectors only
+    if another round follows.
     """
     # the polynomial filter only has to point the block at the wanted subspace, so it may run
     # in float32 (2x cheaper sparse products); Rayleigh-Ritz and the residuals stay in lap's dtype
@@ -344,8 +369,15 @@ def _subspace_iteration(
     x = start * lap.mask.unsqueeze(-1)
     # a random block's Ritz values lie mid-spectrum: the first filter damps [cut, λ_max]
     rows_per_item = lap.mask.sum(1).clamp_min(1).to(dtype)
-    cut = upper * (_FIRST_CUT_PER_COLUMN * p / rows_per_item).clamp(_FIRST_CUT, _FIRST_CUT_MAX)
+    width_cut = _FIRST_CUT_PER_COLUMN * p / rows_per_item
+    cut = upper * width_cut.clamp(_FIRST_CUT, _FIRST_CUT_MAX)
     iters = max(1, max_iter)
+    # where the first cut follows the block's width in every item (not its floor), it is
+    # already near λ_p, and the first round's Rayleigh-Ritz step would only rotate the block and
+    # set a similar cut: a Cholesky QR stands in for it (LMF at N = 2000, training batches).
+    # Where the floor sets the cut (p small next to N: the network's k_e = 32 at N = 2000), it
+    # lies far above λ_p, and the Ritz values' cut saves a round
+    keep_cut = iters > 1 and bool((width_cut >= _FIRST_CUT).all())
     # the locked pairs (eigenvectors, eigenvalues); x, theta: the active block
     x_l = torch.zeros(b, n, 0, dtype=dtype, device=dev)
     theta_l = torch.zeros(b, 0, dtype=dtype, device=dev)
@@ -360,6 +392,10 @@ def _subspace_iteration(
             q = _cholesky_qr(y.reshape(b, n, pa).to(dtype))
             if q is not None:
                 y = _chebyshev_filter(lap, rows, q.to(fd).reshape(b * n, pa), degree, cut, upper)
+                q = _cholesky_qr(y.reshape(b, n, pa).to(dtype)) if keep_cut else None
+                if q is not None:
+                    x = q
+                    continue
         y = y.reshape(b, n, pa).to(dtype)
         if x_l.shape[-1]:
             # the filter amplifies what is left of the locked (lowest) directions most: remove it
@@ -367,20 +403,28 @@ def _subspace_iteration(
         # a filtered random block is never converged (relative residuals ~1e-3): the first
         # round's residuals are not computed unless it is the only one
         check = it > 0 or iters == 1
-        theta, x, lx = _rayleigh_ritz(lap, y, with_lx=check)
+        theta, basis, lbasis, v = _ritz_coefficients(lap, y)
         if bool((theta[:, -1] > upper).any()):
             # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
             # eigenvector): fall back to the safe Gershgorin bound
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
         cut = torch.minimum(theta[:, -1], upper * 0.99)  # the next filter's, if there is one
-        if lx is None:
+        if not check:
+            x = basis @ v
             continue
-        res = (lx - x * theta.unsqueeze(1)).norm(dim=1)
         # rank of every active pair among all pairs, locked ones included (both are sorted)
         rank = torch.arange(pa, device=dev) + (theta_l.unsqueeze(1) < theta.unsqueeze(2)).sum(2)
         wanted = rank < k_e
+        # the wanted pairs are the first columns of every item (θ ascending): only their Ritz
+        # vectors and residuals are formed first, the others only if there is a next round
+        # (and their residuals never: they are not locked)
+        kw = max(1, int(wanted.sum(1).max()))
+        x = basis @ v[..., :kw]
+        res = (lbasis @ v[..., :kw] - x * theta[:, :kw].unsqueeze(1)).norm(dim=1)
+        wanted = wanted[:, :kw]
         rel = res / (tol * upper.reshape(b, 1))
         if bool((rel[wanted] <= 1).all()):
+            theta = theta[:, :kw]
             break
         if it == iters - 1:
             warnings.warn(
@@ -389,7 +433,12 @@ def _subspace_iteration(
                 RuntimeWarning,
                 stacklevel=3,
             )
+            theta = theta[:, :kw]
             break
+        if kw < pa:
+            x = torch.cat([x, basis @ v[..., kw:]], 2)
+            rel = torch.cat([rel, rel.new_full((b, pa - kw), math.inf)], 1)
+            wanted = rank < k_e
         # lock the wanted pairs at the filter's precision floor in every item; pairs only just
         # below the tolerance keep improving, as without locking
         lock = (wanted & (rel <= _LOCK_BELOW)).all(0)
