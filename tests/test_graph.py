@@ -257,7 +257,11 @@ def test_sorted_unique_keys_equal_torch_unique():
         assert torch.equal(ours[0], ref[0]) and torch.equal(ours[1], ref[1])
 
 
-def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monkeypatch):
+@pytest.mark.parametrize("k_e", [16, 64])
+def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monkeypatch, k_e):
+    # k_e = 16 (24 columns of 800 rows): the first cut at its floor, the first round ends in
+    # Rayleigh-Ritz; k_e = 64 (96 columns): the cut follows the block's width, the first round
+    # ends in a Cholesky QR and the low estimate is only seen after the second round's filter
     import lmc_kornia.graph.eigensolver as graph
 
     xs = torch.rand(1, 800, 4, dtype=torch.float64)
@@ -268,9 +272,9 @@ def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monk
     # a too-low estimate lets the filter amplify the top of the spectrum: the solver must notice
     # (Ritz values above it) and fall back to the Gershgorin bound, still converging
     monkeypatch.setattr(graph, "lanczos_upper_bound", lambda lap, seed=0, gershgorin=None: 0.5 * est)
-    lam, u = laplacian_eigenpairs(lap, 16, method="chebyshev")
-    torch.testing.assert_close(lam[0], dense.eigenvalues[:16], atol=1e-8, rtol=0)
-    torch.testing.assert_close(_projector(u[0]), _projector(dense.eigenvectors[:, :16]), atol=1e-5, rtol=0)
+    lam, u = laplacian_eigenpairs(lap, k_e, method="chebyshev")
+    torch.testing.assert_close(lam[0], dense.eigenvalues[:k_e], atol=1e-8, rtol=0)
+    torch.testing.assert_close(_projector(u[0]), _projector(dense.eigenvectors[:, :k_e]), atol=1e-5, rtol=0)
 
 
 def test_rayleigh_ritz_whitening_and_qr_paths_agree(monkeypatch):
