@@ -422,14 +422,16 @@ def test_first_round_rayleigh_ritz_is_left_out_only_where_the_cut_follows_the_bl
 def test_cholesky_qr_is_an_orthonormal_basis_of_the_span():
     import lmc_kornia.graph.eigensolver as graph
 
-    y = torch.randn(2, 500, 40, dtype=torch.float64) @ torch.randn(2, 40, 40, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(0)
+    y = torch.randn(2, 500, 40, generator=gen, dtype=torch.float64)
+    y = y @ torch.randn(2, 40, 40, generator=gen, dtype=torch.float64)
     y[1] *= 1e3  # column scales of a filtered block
     q = graph._cholesky_qr(y)
     eye = torch.eye(40, dtype=torch.float64).expand(2, 40, 40)
     torch.testing.assert_close(q.transpose(1, 2) @ q, eye, atol=1e-10, rtol=0)
     # the same span: y = Q (Qᵀ y)
     torch.testing.assert_close(q @ (q.transpose(1, 2) @ y), y, atol=1e-8 * float(y.abs().max()), rtol=0)
-    y[0, :, 3] = y[0, :, 2]  # singular: no basis
+    y[0, :, 3] = 0.0  # a zero column: the Gram matrix is singular, no basis
     assert graph._cholesky_qr(y) is None
 
 
