@@ -307,7 +307,8 @@ def test_rayleigh_ritz_whitening_and_qr_paths_agree(monkeypatch):
         y = base.clone()
         y[..., -1] = y[..., 0] + scale * y[..., -1]
         paths.clear()
-        theta, x, lx = graph._rayleigh_ritz(lap, y)
+        theta, basis, lbasis, v = graph._ritz_coefficients(lap, y)
+        x, lx = basis @ v, lbasis @ v
         assert paths == expected_path
         torch.testing.assert_close(
             x.transpose(1, 2) @ x, torch.eye(12, dtype=torch.float64)[None], atol=1e-7, rtol=0
@@ -333,7 +334,7 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
     # rescaled as often as the growth requires (every 9 degrees here), however high the degree
     assert torch.isfinite(graph._chebyshev_filter(lap, lap.rows(), x, 96, cut, upper)).all()
     # each filtered item leans on its low end: its Ritz values are the smallest eigenvalues
-    theta, _, _ = graph._rayleigh_ritz(lap, y.reshape(2, 600, 16).double())
+    theta = graph._ritz_coefficients(lap, y.reshape(2, 600, 16).double())[0]
     lam = torch.linalg.eigvalsh(lap.to_dense())
     assert (theta[:, 0] < lam[:, 40]).all()
     # and equals filtering the item alone, and the unscaled recurrence in float64 (both up to

@@ -71,7 +71,7 @@ def _ritz_coefficients(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, 
     ``LY`` (both :math:`(B, N, p)`) and coefficients ``V`` :math:`(B, p, p)`, so the Ritz vectors
     are ``X = Y V`` (orthonormal) and ``LX = LY V``. Factored, because a caller often needs only
     some of the columns (the wanted pairs of a round that converges): each of the two products
-    is an ``N x p x p`` GEMM, a fifth of a Rayleigh-Ritz step at ``p = 192``. The projection
+    is an ``N x p x p`` GEMM (0.9 ms at 2000 x 192 in float32, of a 6-8 ms step). The projection
     ``Wᵀ yᵀ L y W`` uses a whitening ``W`` of ``S = yᵀy`` (no ``N x p`` factorisation), with ``D``
     the inverse column norms and ``S' = D S D``: ``W = D R^{-T}`` from the Cholesky factor
     ``S' = R Rᵀ`` where its pivots show the block well conditioned (``1 / min R_ii² <= 1e6``:
@@ -107,18 +107,6 @@ def _ritz_coefficients(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, 
     h = q.transpose(1, 2) @ lq
     theta, v = torch.linalg.eigh(0.5 * (h + h.transpose(1, 2)))
     return theta, q, lq, v
-
-
-def _rayleigh_ritz(
-    lap: GraphLaplacian, y: Tensor, with_lx: bool = True
-) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Ritz values and vectors of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`.
-
-    Returns ``(θ, X, LX)`` with ``X`` orthonormal (``LX`` None unless ``with_lx``); see
-    :func:`_ritz_coefficients` for how.
-    """
-    theta, basis, lbasis, v = _ritz_coefficients(lap, y)
-    return theta, basis @ v, lbasis @ v if with_lx else None
 
 
 def lanczos_upper_bound(
@@ -419,29 +407,26 @@ def _subspace_iteration(
         # vectors and residuals are formed first, the others only if there is a next round
         # (and their residuals never: they are not locked)
         kw = max(1, int(wanted.sum(1).max()))
+        wanted = wanted[:, :kw]
         x = basis @ v[..., :kw]
         res = (lbasis @ v[..., :kw] - x * theta[:, :kw].unsqueeze(1)).norm(dim=1)
-        wanted = wanted[:, :kw]
         rel = res / (tol * upper.reshape(b, 1))
-        if bool((rel[wanted] <= 1).all()):
-            theta = theta[:, :kw]
-            break
-        if it == iters - 1:
+        converged = bool((rel[wanted] <= 1).all())
+        if not converged and it == iters - 1:
             warnings.warn(
                 f"laplacian eigenpairs: not converged after {iters} iterations "
                 f"(relative residual {float(rel[wanted].max()) * tol:.2e} > tol {tol:.0e})",
                 RuntimeWarning,
                 stacklevel=3,
             )
+        if converged or it == iters - 1:
             theta = theta[:, :kw]
             break
-        if kw < pa:
-            x = torch.cat([x, basis @ v[..., kw:]], 2)
-            rel = torch.cat([rel, rel.new_full((b, pa - kw), math.inf)], 1)
-            wanted = rank < k_e
+        x = torch.cat([x, basis @ v[..., kw:]], 2)
         # lock the wanted pairs at the filter's precision floor in every item; pairs only just
-        # below the tolerance keep improving, as without locking
-        lock = (wanted & (rel <= _LOCK_BELOW)).all(0)
+        # below the tolerance keep improving, as without locking (only the first kw can be wanted)
+        lock = torch.zeros(pa, dtype=torch.bool, device=dev)
+        lock[:kw] = (wanted & (rel <= _LOCK_BELOW)).all(0)
         n_lock = int(lock.sum())
         if n_lock and x_l.shape[-1] + n_lock >= p // 4:  # else not worth the projections
             x_l = torch.cat([x_l, x[..., lock]], 2)
