@@ -167,15 +167,30 @@ class KillAt(L.Callback):
     """Sends this process ``signal`` when training reaches ``step`` (at the start of that batch);
     ``group``: to its whole process group (DataLoader workers included), as a scheduler does;
     ``linger``: seconds the batch then goes on (a real step is long enough for what the signal
-    did elsewhere, e.g. a worker's death, to reach the main process mid-batch)."""
+    did elsewhere, e.g. a worker's death, to reach the main process mid-batch);
+    ``in_validation``: at the start of the first validation batch at that step instead."""
 
     def __init__(
-        self, step: int, signal: int = int(signal.SIGKILL), group: bool = False, linger: float = 0.0
+        self,
+        step: int,
+        signal: int = int(signal.SIGKILL),
+        group: bool = False,
+        linger: float = 0.0,
+        in_validation: bool = False,
     ) -> None:
         self.step, self.signal, self.group, self.linger = step, signal, group, linger
+        self.in_validation = in_validation
         self.sent = False
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if not self.in_validation:
+            self._fire(trainer)
+
+    def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
+        if self.in_validation and not trainer.sanity_checking:
+            self._fire(trainer)
+
+    def _fire(self, trainer) -> None:
         if trainer.global_step == self.step and not self.sent:
             self.sent = True
             if self.group:

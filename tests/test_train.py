@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -253,6 +254,72 @@ def test_killed_run_resumes_from_its_last_step_with_the_same_best_score_and_batc
     assert resumed["global_step"] == full["global_step"] == 12
     assert resumed["best_score"] == pytest.approx(full["best_score"], abs=1e-6)
     assert Path(resumed["best_checkpoint"]).name == Path(full["best_checkpoint"]).name
+
+
+def _best_state(ckpt_path):
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    (state,) = (v for k, v in ckpt["callbacks"].items() if k.startswith("BestCheckpoint"))
+    return ckpt["global_step"], state
+
+
+def _refiner_state(run_dir):
+    return LMCRefiner.from_pretrained(Path(run_dir) / "lmc_refiner.pt").net.state_dict()
+
+
+#: periodic last.ckpt writes at every validation step (the default 100/100, scaled down)
+EVERY_VALIDATION = [*RESUME[:2], "callbacks.last_checkpoint.every_n_train_steps=4"]
+
+
+@pytest.mark.slow
+def test_a_periodic_resume_point_on_a_validation_step_is_written_after_that_validation(tmp_path):
+    # R1: last.ckpt written at the end of batch 4, before its validation, resumed past that
+    # validation: its best (the run's first) was forgotten and another run's refiner shipped
+    full = run(train_cfg([*TINY, *EVERY_VALIDATION], tmp_path / "full"))
+    rc, out = _train_subprocess(
+        tmp_path / "killed",
+        [*EVERY_VALIDATION, "+callbacks.kill._target_=tests.helpers.KillAt", "+callbacks.kill.step=6"],
+        tmp_path,
+    )
+    assert rc == -signal.SIGKILL, out
+    last = tmp_path / "killed" / "checkpoints" / "last.ckpt"
+    step, best = _best_state(last)
+    assert step == 4 and best["best_model_score"] is not None  # the validation at step 4 is in it
+    assert Path(best["best_model_path"]).is_file()
+    resumed = run(train_cfg([*TINY, *EVERY_VALIDATION, f"ckpt_path={last}"], tmp_path / "resumed"))
+    assert resumed["best_score"] == pytest.approx(full["best_score"], abs=1e-6)
+    assert Path(resumed["best_checkpoint"]).name == Path(full["best_checkpoint"]).name
+    a, b = _refiner_state(tmp_path / "full"), _refiner_state(tmp_path / "resumed")
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the uninterrupted run's refiner
+
+
+@pytest.mark.slow
+def test_sigterm_in_the_final_validation_then_the_documented_resume_finishes_the_run(tmp_path):
+    # R1: last.ckpt of the final step held the best path of before that validation, which the
+    # validation's better checkpoint then deleted: the resume failed with FileNotFoundError
+    kill = ["+callbacks.kill._target_=tests.helpers.KillAt", "+callbacks.kill.step=12"]
+    kill += [f"+callbacks.kill.signal={int(signal.SIGTERM)}", "+callbacks.kill.in_validation=true"]
+    rc, out = _train_subprocess(tmp_path / "run", [*EVERY_VALIDATION, *kill], tmp_path)
+    assert rc in (0, 128 + signal.SIGTERM), out
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    step, best = _best_state(last)
+    assert step == 12 and Path(best["best_model_path"]).is_file()
+    rc, out = _train_subprocess(tmp_path / "run", [*EVERY_VALIDATION, f"ckpt_path={last}"], tmp_path)
+    assert rc == 0, out
+    assert (tmp_path / "run" / "lmc_refiner.pt").is_file() and (tmp_path / "run" / "summary.json").is_file()
+
+
+@pytest.mark.slow
+def test_resuming_a_copied_last_ckpt_whose_run_is_gone_keeps_its_own_best(tmp_path, caplog):
+    # R4: the old best checkpoint's path was kept, and the run failed at its end on loading it
+    run(train_cfg([*TINY, "trainer.max_steps=8", *RESUME[1:]], tmp_path / "first"))
+    copy = tmp_path / "copied.ckpt"
+    shutil.copy(tmp_path / "first" / "checkpoints" / "last.ckpt", copy)
+    shutil.rmtree(tmp_path / "first")
+    with caplog.at_level("WARNING"):
+        resumed = run(train_cfg([*TINY, *RESUME, f"ckpt_path={copy}"], tmp_path / "resumed"))
+    assert "is gone" in caplog.text
+    assert resumed["global_step"] == 12 and Path(resumed["best_checkpoint"]).is_file()
+    assert (tmp_path / "resumed" / "lmc_refiner.pt").is_file()
 
 
 #: a long run that SIGTERMs itself at the start of step 5 (no periodic checkpoint)

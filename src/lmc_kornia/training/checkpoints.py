@@ -4,11 +4,14 @@
   ``every_n_train_steps`` steps, at the end of training and when training is interrupted
   (SIGTERM, Ctrl-C). Lightning's own ``save_last`` writes it only when a top-k checkpoint is
   saved, i.e. when the monitored score improves, so a run killed later restarted from an older
-  step. The file is written beside and renamed into place: a kill during the write leaves the
-  previous ``last.ckpt`` intact.
+  step. A step that a validation follows is saved after that validation, never before it:
+  Lightning resumes a state saved at a batch's end past the validation due there, which would
+  then never run. The file is written beside, fsynced and renamed into place: a kill during the
+  write leaves the previous ``last.ckpt`` intact.
 - :class:`BestCheckpoint` is Lightning's ``ModelCheckpoint`` that keeps the best score and path
   when a run is resumed into another directory (Lightning's forgets them there, so the first
-  validation after the resume became "best" whatever its score).
+  validation after the resume became "best" whatever its score), and forgets them, with a
+  warning, when the best checkpoint's file is gone (a ``last.ckpt`` copied away from its run).
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from typing import Any
 
 import lightning as L
 from lightning.pytorch.callbacks import Checkpoint, ModelCheckpoint
+
+from lmc_kornia.files import replace_durably
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +48,10 @@ class LastCheckpoint(Checkpoint):
             raise ValueError(f"every_n_train_steps must be >= 0, got {every_n_train_steps}")
         self.dirpath = Path(dirpath)
         self.every_n_train_steps = every_n_train_steps
-        self._saved_step = -1
+        # (global step, validations ended) of the state last written: a validation changes the
+        # state (best score, loop counters) without a step
+        self._saved: tuple[int, int] = (-1, -1)
+        self._validations = 0
 
     @property
     def path(self) -> Path:
@@ -51,22 +59,28 @@ class LastCheckpoint(Checkpoint):
 
     def save(self, trainer: L.Trainer) -> None:
         """Write the trainer's state to ``last.ckpt`` (all ranks call it; rank 0 writes)."""
-        if trainer.sanity_checking or trainer.global_step == self._saved_step:
+        key = (trainer.global_step, self._validations)
+        if trainer.sanity_checking or key == self._saved:
             return
         tmp = self.dirpath / f".{self.FILENAME}.tmp"
         if trainer.is_global_zero:
             self.dirpath.mkdir(parents=True, exist_ok=True)
         trainer.save_checkpoint(tmp)
         if trainer.is_global_zero:
-            os.replace(tmp, self.path)
-        self._saved_step = trainer.global_step
+            replace_durably(tmp, self.path)
+        self._saved = key
 
     def on_train_batch_end(self, trainer: L.Trainer, *args: Any) -> None:
-        if self.every_n_train_steps and trainer.global_step % self.every_n_train_steps == 0:
+        if (
+            self.every_n_train_steps
+            and trainer.global_step % self.every_n_train_steps == 0
+            and not validation_follows(trainer)
+        ):
             self.save(trainer)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if trainer.state.fn == "fit":
+        if trainer.state.fn == "fit" and not trainer.sanity_checking:
+            self._validations += 1
             self.save(trainer)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -77,7 +91,9 @@ class LastCheckpoint(Checkpoint):
     ) -> None:
         # SIGTERM (Lightning raises SIGTERMException after the current batch) or Ctrl-C: keep the
         # state reached so far, so that the same command with ckpt_path= resumes it
-        if trainer.state.fn != "fit":
+        # a state saved inside a validation would resume it with part of its metrics lost: the
+        # last write (before the batch that the validation follows) is kept instead
+        if trainer.state.fn != "fit" or trainer.validating:
             return
         try:
             self.save(trainer)
@@ -94,4 +110,35 @@ class BestCheckpoint(ModelCheckpoint):
     """
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        best = state_dict.get("best_model_path") or ""
+        if best and not Path(best).is_file():
+            log.warning(
+                "the best checkpoint this run resumes from, %s (%s %s), is gone: its score is "
+                "forgotten, and the best of this run's own validations is kept",
+                best,
+                self.monitor,
+                state_dict.get("best_model_score"),
+            )
+            state_dict = {
+                **state_dict,
+                "best_model_path": "",
+                "best_model_score": None,
+                "best_k_models": {},
+                "kth_best_model_path": "",
+                "kth_value": None,
+            }
         super().load_state_dict({**state_dict, "dirpath": self.dirpath})
+
+
+def validation_follows(trainer: L.Trainer) -> bool:
+    """Whether Lightning validates right after the training batch that has just ended.
+
+    Lightning's own decision (``_should_check_val_fx`` of its epoch loop: the validation
+    interval, the last batch of a finite loader, a requested stop); a Lightning without it
+    answers True, so that the write waits for the validation (``on_validation_end``).
+    """
+    loop = trainer.fit_loop.epoch_loop
+    try:
+        return bool(loop._should_check_val_fx(trainer.fit_loop._data_fetcher))
+    except (AttributeError, TypeError):  # another Lightning's private API
+        return True
