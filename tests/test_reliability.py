@@ -432,3 +432,77 @@ def test_two_processes_computing_the_same_cache_entry_keep_the_first(tmp_path):
     assert np.array_equal(got["xy"], np.zeros((2, 2)))  # the caller gets what it computed
     with h5py.File(first.feat_path, "r") as f:
         assert list(f) == ["img"] and np.array_equal(f["img"]["xy"][()], np.ones((2, 2)))
+
+
+_MERGE_DRIVER = """
+import os, signal, sys
+import h5py
+copy, done = h5py.Group.copy, [0]
+def copy_then_signal(self, *args, **kwargs):  # the signal right after the n-th pair is copied
+    copy(self, *args, **kwargs)
+    done[0] += 1
+    if done[0] == {n}:
+        os.kill(os.getpid(), {sig})
+h5py.Group.copy = copy_then_signal
+from lmc_kornia.prepare import main
+sys.argv = ["lmc_kornia.prepare", *sys.argv[1:]]
+main()
+"""
+
+
+def _named_cache(path, prefix, n=3):
+    from lmc_kornia.data.cache import open_cache, write_pair
+
+    with open_cache(path, "pairs", {"kind": "test"}) as f:
+        for i in range(n):
+            pix = np.random.default_rng(hash(prefix) % 2**32 + i).random((50, 4))
+            write_pair(f, f"{prefix}{i}", {"pixels": pix, "labels": np.ones(50)})
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_an_interrupted_merge_leaves_the_output_as_it_was_and_the_rerun_completes(tmp_path, sig):
+    # R2: the merge copied groups into the output in place, without SIGTERM handling: killed, the
+    # output (one that already held pairs too) became unreadable ("bad heap free list")
+    import signal
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT, cache_contents
+
+    a, b = _named_cache(tmp_path / "a.h5", "a"), _named_cache(tmp_path / "b.h5", "b")
+    out = _named_cache(tmp_path / "out.h5", "o")
+    before = out.read_bytes()
+    cmd = [sys.executable, "-c", _MERGE_DRIVER.format(n=4, sig=int(getattr(signal, sig)))]
+    cmd += [f"merge=[{a},{b}]", f"output={out}", f"hydra.run.dir={tmp_path / 'h'}"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == (128 + signal.SIGTERM if sig == "SIGTERM" else -signal.SIGKILL), res.stderr
+    assert out.read_bytes() == before  # untouched, readable
+    from lmc_kornia.prepare import prepare
+    from tests.helpers import prepare_cfg
+
+    counts = prepare(prepare_cfg(merge=f"[{a},{b}]", output=out))
+    assert counts == {"pairs": 6, "rejected": 0}
+    got = cache_contents(out)
+    want = {**cache_contents(a), **cache_contents(b), **cache_contents(tmp_path / "out.h5")}
+    assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == ["a.h5", "b.h5", "out.h5"]
+
+
+def test_merges_that_cannot_be_done_say_why(tmp_path):
+    from lmc_kornia.data.cache import merge_caches, open_cache, write_pair
+    from lmc_kornia.prepare import prepare
+    from tests.helpers import prepare_cfg
+
+    a = _named_cache(tmp_path / "a.h5", "a")
+    with pytest.raises(ValueError, match="is one of the inputs"):
+        merge_caches([a], a)
+    with pytest.raises(ValueError, match="at least one input"):  # merge=[] built a default source
+        prepare(prepare_cfg(merge="[]", output=tmp_path / "o.h5"))
+    other = tmp_path / "other.h5"
+    with open_cache(other, "pairs", {"kind": "other"}) as f:
+        write_pair(f, "x", {"pixels": np.zeros((3, 4))})
+    with pytest.raises(ValueError, match=r"other.h5: settings kind: 'test' in the first, 'other' now"):
+        merge_caches([a, other], tmp_path / "o.h5")
+    assert not (tmp_path / "o.h5").exists()

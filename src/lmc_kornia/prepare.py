@@ -50,7 +50,7 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
     """Check the config, build the source, run it into ``cfg.output``; returns the counts."""
     if not cfg.output:
         raise ValueError("output=<path of the HDF5 cache> is required")
-    if cfg.merge:
+    if cfg.merge is not None:  # merge=[] too: an empty list is refused, not a default source built
         return merge_caches(list(cfg.merge), cfg.output)
     if cfg.features.detector not in DETECTORS:
         raise ValueError(f"unknown features.detector {cfg.features.detector!r}; known: {list(DETECTORS)}")
@@ -76,7 +76,10 @@ def main(cfg: DictConfig) -> None:
     try:
         prepare(cfg)
     except Terminated:
-        log.warning("terminated: %s holds every pair completed so far; the same command resumes", cfg.output)
+        if cfg.merge is not None:
+            log.warning("terminated: %s is as it was before the merge; run the merge again", cfg.output)
+        else:
+            log.warning("terminated: %s holds every pair completed so far; the same command resumes", cfg.output)
         sys.exit(128 + signal.SIGTERM)
 
 

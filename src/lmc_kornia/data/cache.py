@@ -24,11 +24,14 @@ leave the file unreadable: HDF5 files appended in place are not crash-safe.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
+
+from lmc_kornia.files import atomic_path
 
 SCHEMA_VERSION = 1
 _TMP = ".partial"
@@ -193,41 +196,67 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
     """Merge caches (e.g. the shards of one ``prepare`` run) into ``output``.
 
     All inputs must share the schema, source, normalisation and settings; a pair name present in
-    two inputs must hold the same data (a shard run twice), else it is an error.
+    two inputs must hold the same data (a shard run twice), else it is an error. The merge is
+    written to a temporary file beside ``output`` (a copy of ``output`` where it exists), flushed
+    and renamed over it: a SIGTERM (exit 143 from ``prepare``), a SIGKILL or an error at any
+    moment leaves ``output`` as it was.
 
     Returns:
         ``{"pairs": ..., "rejected": ...}`` counts added to ``output``.
     """
+    from lmc_kornia.data.build import sigterm_raises
+
     if not inputs:
         raise ValueError("merge needs at least one input cache")
+    output = Path(output)
+    if any(Path(p).resolve() == output.resolve() for p in inputs):
+        raise ValueError(f"merge: the output {output} is one of the inputs; choose another output file")
     heads = []
     for p in inputs:
         with read_cache(p) as f:
             heads.append((str(f.attrs["source"]), cache_normalization(f), f.attrs.get("settings")))
     if len(set(heads)) != 1:
+        first = heads[0]
         raise ValueError(
-            "caches to merge differ in source, normalisation or settings: "
-            + "; ".join(f"{p}: {h[:2]}" for p, h in zip(inputs, heads, strict=True))
+            f"caches to merge differ from {inputs[0]} in source, normalisation or settings: "
+            + "; ".join(_head_difference(p, first, h) for p, h in zip(inputs, heads, strict=True) if h != first)
         )
     source, norm, settings = heads[0]
+    output.parent.mkdir(parents=True, exist_ok=True)
     added = {"pairs": 0, "rejected": 0}
-    with open_cache(output, source, json.loads(settings) if settings else None, norm) as out:
-        for p in inputs:
-            with read_cache(p) as f:
-                for group in ("pairs", "rejected"):
-                    for name in f.get(group, ()):
-                        if name.endswith(_TMP):
-                            continue
-                        if name in out[group]:
-                            if group == "pairs" and not _same_group(f[group][name], out[group][name]):
-                                raise ValueError(
-                                    f"pair {name!r} of {p} differs from the one already in {output}"
-                                )
-                            continue
-                        f.copy(f[group][name], out[group], name=name)
-                        added[group] += 1
-                out.flush()
+    with sigterm_raises(), atomic_path(output) as tmp:
+        if output.exists():
+            read_cache(output).close()  # unreadable: refused before anything is copied
+            shutil.copyfile(output, tmp)
+        with open_cache(tmp, source, json.loads(settings) if settings else None, norm) as out:
+            for p in inputs:
+                with read_cache(p) as f:
+                    for group in ("pairs", "rejected"):
+                        for name in f.get(group, ()):
+                            if name.endswith(_TMP):
+                                continue
+                            if name in out[group]:
+                                if group == "pairs" and not _same_group(f[group][name], out[group][name]):
+                                    raise ValueError(
+                                        f"pair {name!r} of {p} differs from the one already in {output}"
+                                    )
+                                continue
+                            f.copy(f[group][name], out[group], name=name)
+                            added[group] += 1
     return added
+
+
+def _head_difference(path: str | Path, first: tuple, head: tuple) -> str:
+    """What of (source, normalisation, settings) ``path`` has other than the first input."""
+    what = []
+    if head[0] != first[0]:
+        what.append(f"source {head[0]!r} (not {first[0]!r})")
+    if head[1] != first[1]:
+        what.append(f"normalisation {head[1]!r} (not {first[1]!r})")
+    if head[2] != first[2]:
+        diff = _differences(json.loads(first[2] or "{}"), json.loads(head[2] or "{}"))
+        what.append("settings " + ", ".join(d.replace(" in the cache, ", " in the first, ") for d in diff))
+    return f"{path}: {'; '.join(what)}"
 
 
 def _same_group(a: h5py.Group, b: h5py.Group) -> bool:
