@@ -79,7 +79,9 @@ def main(cfg: DictConfig) -> None:
         if cfg.merge is not None:
             log.warning("terminated: %s is as it was before the merge; run the merge again", cfg.output)
         else:
-            log.warning("terminated: %s holds every pair completed so far; the same command resumes", cfg.output)
+            log.warning(
+                "terminated: %s holds every pair completed so far; the same command resumes", cfg.output
+            )
         sys.exit(128 + signal.SIGTERM)
 
 

@@ -219,7 +219,9 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
         first = heads[0]
         raise ValueError(
             f"caches to merge differ from {inputs[0]} in source, normalisation or settings: "
-            + "; ".join(_head_difference(p, first, h) for p, h in zip(inputs, heads, strict=True) if h != first)
+            + "; ".join(
+                _head_difference(p, first, h) for p, h in zip(inputs, heads, strict=True) if h != first
+            )
         )
     source, norm, settings = heads[0]
     output.parent.mkdir(parents=True, exist_ok=True)
