@@ -246,3 +246,57 @@ def test_sharded_evaluate_merges_into_the_unsharded_report(tmp_path):
         run("bad", f"merge=[{tmp_path / 'part0'},{tmp_path / 'part2'}]")
     with pytest.raises(ValueError, match="shard must be i/n"):
         run("bad2", "shard=3/3")
+
+
+@pytest.mark.realdata
+def test_hloc_filter_never_overwrites_its_inputs_nor_leaves_a_partial_output(data_dir, tmp_path):
+    # R3: output=features.h5 replaced the features by a copy of matches.h5, output=pairs.txt the
+    # pairs list; R5: the output was the unfiltered copy until filtering ended (and after an error)
+    from lmc_kornia.hloc import filter_matches
+
+    names = _write_hloc(tmp_path, data_dir)
+    refiner = LMCRefiner.from_pretrained("pose-v2")
+    files = {k: tmp_path / f for k, f in (("features", "features.h5"), ("matches", "matches.h5"))}
+    files["pairs"] = tmp_path / "pairs.txt"
+    before = {k: p.read_bytes() for k, p in files.items()}
+    for key, path in files.items():
+        with pytest.raises(ValueError, match=f"not the input {key} file"):
+            filter_matches(files["features"], files["matches"], files["pairs"], path, refiner)
+    assert {k: p.read_bytes() for k, p in files.items()} == before
+    out = tmp_path / "matches-lmc.h5"
+    out.write_bytes(b"a previous good output")
+    bad_pairs = tmp_path / "bad_pairs.txt"
+    bad_pairs.write_text(f"{names[0]} {names[1]}\n{names[2]} nowhere.jpg\n")
+    with h5py.File(files["matches"], "a") as f:  # a pair whose second image has no features
+        f.create_group(f"{names[2].replace('/', '-')}/nowhere.jpg")["matches0"] = np.zeros(3, np.int32)
+    with pytest.raises(
+        ValueError, match=r"no features of image 'nowhere.jpg' \(pair query/0012.jpg nowhere.jpg\)"
+    ):
+        filter_matches(files["features"], files["matches"], bad_pairs, out, refiner)
+    assert out.read_bytes() == b"a previous good output"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+    with pytest.raises(FileNotFoundError, match="hloc pairs file not found"):
+        filter_matches(files["features"], files["matches"], tmp_path / "none.txt", out, refiner)
+    with pytest.raises(FileNotFoundError, match="output's folder does not exist"):
+        filter_matches(files["features"], files["matches"], files["pairs"], tmp_path / "no" / "o.h5", refiner)
+
+
+@pytest.mark.realdata
+def test_hloc_filter_filters_a_pair_listed_in_both_orders_once(data_dir, tmp_path):
+    # R7: hloc's retrieval lists hold "a b" and "b a": the stored pair was filtered twice (37 kept -> 10)
+    from lmc_kornia.hloc import filter_matches
+
+    names = _write_hloc(tmp_path, data_dir)
+    refiner = LMCRefiner.from_pretrained("pose-v2")
+    once, twice = tmp_path / "once.txt", tmp_path / "twice.txt"
+    once.write_text(f"{names[0]} {names[1]}\n")
+    twice.write_text(f"{names[0]} {names[1]}\n{names[1]} {names[0]}\n")
+    f, m = tmp_path / "features.h5", tmp_path / "matches.h5"
+    a = filter_matches(f, m, once, tmp_path / "a.h5", refiner)
+    b = filter_matches(f, m, twice, tmp_path / "b.h5", refiner)
+    assert b["repeated"] == 1 and {k: b[k] for k in ("pairs", "kept", "rejected")} == {
+        k: a[k] for k in ("pairs", "kept", "rejected")
+    }
+    key = "db-0001.jpg/db-0006.jpg"
+    with h5py.File(tmp_path / "a.h5") as fa, h5py.File(tmp_path / "b.h5") as fb:
+        assert np.array_equal(fa[key]["matches0"], fb[key]["matches0"])

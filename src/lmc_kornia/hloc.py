@@ -22,6 +22,8 @@ import h5py
 import numpy as np
 import torch
 
+from lmc_kornia.files import atomic_path
+from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
 
 
@@ -101,45 +103,116 @@ def filter_matches(
             ``K^{-1}`` weight gets a plausible K (focal ``pseudo_focal`` x the long side).
 
     Returns:
-        ``{"pairs", "missing", "kept", "rejected"}`` counts.
+        ``{"pairs", "missing", "kept", "rejected", "repeated"}`` counts (``repeated``: a pair
+        listed again, either order, filtered once).
+
+    Raises:
+        FileNotFoundError: an input or the output's folder missing; ValueError: ``output`` is
+        one of the inputs, or a pair's data is not hloc's layout (the pair and key named).
+        ``output`` is written only when every pair is done (a temporary file renamed).
     """
     if refiner.net.conf.get("image_feats_dim"):
         raise ValueError(
             "hloc_filter needs a coordinates-only weight (hloc's features have no SIFT orientations/scales)"
         )
     output = Path(output)
-    if Path(matches).resolve() == output.resolve():
-        raise ValueError("output must be a new file, not the input matches.h5")
-    shutil.copyfile(matches, output)
-    counts = {"pairs": 0, "missing": 0, "kept": 0, "rejected": 0}
-    with h5py.File(features, "r") as ff, h5py.File(output, "r+") as fm:
-        for n0, n1 in read_pairs(pairs):
-            found = find_pair(fm, n0, n1)
-            if found is None:
-                counts["missing"] += 1
-                continue
-            key, reverse = found
-            a, b = (n1, n0) if reverse else (n0, n1)  # the stored orientation: matches0 indexes a's keypoints
-            for n in (a, b):
-                if n not in ff:
-                    raise KeyError(f"{features}: no features of image {n!r} (pair {n0} {n1})")
-            grp = fm[key]
-            m = np.asarray(grp["matches0"]).astype(np.int64)
-            valid = np.flatnonzero(m >= 0)
-            counts["pairs"] += 1
-            if len(valid) == 0:
-                continue
-            k0 = np.asarray(ff[a]["keypoints"], dtype=np.float64)[valid]
-            k1 = np.asarray(ff[b]["keypoints"], dtype=np.float64)[m[valid]]
-            kept = _score(refiner, k0, k1, ff[a], ff[b], a, b, cameras, pseudo_focal)
-            m[valid[~kept]] = -1
-            scores = np.asarray(grp["matching_scores0"]).copy()
-            scores[valid[~kept]] = 0.0
-            grp["matches0"][...] = m.astype(grp["matches0"].dtype)
-            grp["matching_scores0"][...] = scores
-            counts["kept"] += int(kept.sum())
-            counts["rejected"] += int((~kept).sum())
+    for name, path in (("features", features), ("matches", matches), ("pairs", pairs)):
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"hloc {name} file not found: {path}")
+        if Path(path).resolve() == output.resolve():
+            raise ValueError(f"output must be a new file, not the input {name} file {path}")
+    if not output.parent.is_dir():
+        raise FileNotFoundError(f"the output's folder does not exist: {output.parent}")
+    pair_list = read_pairs(pairs)
+    counts = {"pairs": 0, "missing": 0, "kept": 0, "rejected": 0, "repeated": 0}
+    done: set[str] = set()
+    # filtered in a copy, renamed over output at the end: an error or a kill leaves no
+    # unfiltered or half-filtered file under the output's name (a previous output stays)
+    with atomic_path(output) as tmp:
+        shutil.copyfile(matches, tmp)
+        with h5py.File(features, "r") as ff, h5py.File(tmp, "r+") as fm:
+            for n0, n1 in pair_list:
+                found = find_pair(fm, n0, n1)
+                if found is None:
+                    counts["missing"] += 1
+                    continue
+                key, reverse = found
+                if key in done:  # "a b" and "b a" (retrieval lists): one stored pair, filtered once
+                    counts["repeated"] += 1
+                    continue
+                done.add(key)
+                a, b = (n1, n0) if reverse else (n0, n1)  # stored orientation: matches0 indexes a's keypoints
+                _filter_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal, counts)
     return counts
+
+
+def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
+    if key not in group:
+        raise ValueError(f"{where}: no {key!r} dataset (hloc's layout: {sorted(group)})")
+    return np.asarray(group[key])
+
+
+def _filter_pair(
+    grp: h5py.Group,
+    ff: h5py.File,
+    a: str,
+    b: str,
+    pair: str,
+    refiner: LMCRefiner,
+    cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None,
+    pseudo_focal: float,
+    counts: dict[str, int],
+) -> None:
+    """Set the rejected matches of one stored pair to -1 (score 0) in place."""
+    for n in (a, b):
+        if n not in ff:
+            raise ValueError(f"features: no features of image {n!r} (pair {pair})")
+    m = _read(grp, "matches0", f"matches of pair {pair}").astype(np.int64)
+    k0_all = _read(ff[a], "keypoints", f"features of {a!r}").astype(np.float64)
+    k1_all = _read(ff[b], "keypoints", f"features of {b!r}").astype(np.float64)
+    if m.ndim != 1 or len(m) != len(k0_all) or m.max(initial=-1) >= len(k1_all) or m.min(initial=0) < -1:
+        raise ValueError(
+            f"matches of pair {pair}: matches0 must be ({len(k0_all)},) indices into {b!r}'s "
+            f"{len(k1_all)} keypoints or -1, got shape {m.shape} in [{m.min(initial=0)}, {m.max(initial=0)}]"
+        )
+    valid = np.flatnonzero(m >= 0)
+    counts["pairs"] += 1
+    if len(valid) == 0:
+        return
+    scores = _read(grp, "matching_scores0", f"matches of pair {pair}").astype(np.float64).copy()
+    side = _side_inputs(refiner, ff[a], ff[b], valid, m[valid], scores[valid], pair)
+    kept = _score(refiner, k0_all[valid], k1_all[m[valid]], ff[a], ff[b], a, b, cameras, pseudo_focal, side)
+    m[valid[~kept]] = -1
+    scores[valid[~kept]] = 0.0
+    grp["matches0"][...] = m.astype(grp["matches0"].dtype)
+    grp["matching_scores0"][...] = scores.astype(grp["matching_scores0"].dtype)
+    counts["kept"] += int(kept.sum())
+    counts["rejected"] += int((~kept).sum())
+
+
+def _side_inputs(
+    refiner: LMCRefiner,
+    f0: h5py.Group,
+    f1: h5py.Group,
+    i0: np.ndarray,
+    i1: np.ndarray,
+    scores: np.ndarray,
+    pair: str,
+) -> dict[str, torch.Tensor]:
+    """The side information a weight reads: Lowe ratio and mutual flag from hloc's descriptors
+    ``(D, N)``, or the matcher's ``matching_scores0`` as ``match_scores``."""
+    side = refiner.net.conf.get("side_info") or []
+    if not side:
+        return {}
+    if "ratio" in side and "descriptors" in f0 and "descriptors" in f1:
+        d0 = torch.from_numpy(np.asarray(f0["descriptors"], dtype=np.float32).T)
+        d1 = torch.from_numpy(np.asarray(f1["descriptors"], dtype=np.float32).T)
+        idx = torch.from_numpy(np.stack([i0, i1], 1))
+        ratio, mutual = descriptor_cues(d0, d1, idx)
+        return {"ratio": ratio, "mutual": mutual}
+    if "match_scores" in side:
+        return {"match_scores": torch.from_numpy(np.clip(scores, 0.0, 1.0)).float()}
+    raise ValueError(f"features of pair {pair}: this weight needs the descriptors for its side information")
 
 
 def _score(
@@ -152,15 +225,18 @@ def _score(
     b: str,
     cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None,
     pseudo_focal: float,
+    side: dict[str, torch.Tensor] | None = None,
 ) -> np.ndarray:
     """The refiner's verdict on the matches ``(k0[i], k1[i])`` of images ``a``, ``b``."""
-    hw = [np.asarray(g["image_size"], dtype=np.float64)[::-1] for g in (f0, f1)]  # hloc: (W, H)
+    hw = [
+        _read(g, "image_size", f"features of {n!r}").astype(np.float64)[::-1] for g, n in ((f0, a), (f1, b))
+    ]
     data: dict[str, Any] = {}
     if refiner.normalization == "intrinsics":
         if cameras is not None:
             for n in (a, b):
                 if n not in cameras:
-                    raise KeyError(f"cameras: no intrinsics of image {n!r}")
+                    raise ValueError(f"cameras: no intrinsics of image {n!r}")
             (K0, d0), (K1, d1) = cameras[a], cameras[b]
             k0, k1 = _undistort(k0, K0, d0), _undistort(k1, K1, d1)
         else:
@@ -170,5 +246,7 @@ def _score(
         data.update(K0=torch.from_numpy(K0), K1=torch.from_numpy(K1))
     else:
         data.update(hw0=hw[0], hw1=hw[1])
-    data.update(keypoints0=torch.from_numpy(k0).float(), keypoints1=torch.from_numpy(k1).float())
+    data.update(
+        keypoints0=torch.from_numpy(k0).float(), keypoints1=torch.from_numpy(k1).float(), **(side or {})
+    )
     return refiner(data)["inliers"].numpy()

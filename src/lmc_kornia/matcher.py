@@ -13,7 +13,8 @@ normalisation) uses ``K1``/``K2`` when given, else a plausible pinhole K from th
 (focal ``pseudo_focal`` x the long side, centred principal point); a dynamic-scene weight uses
 the image sizes. For an LMCNet-F weight the 134 + 2 descriptor features are built from the
 descriptors and the LAFs' scales and orientations (responses: ``responses1``/``responses2`` when
-given, else the reference statistics' mean).
+given, else the reference statistics' mean). A weight trained with side information
+(``pose-v3``) gets each match's Lowe ratio and mutual flag, computed here from the descriptors.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from kornia.feature import DescriptorMatcher, get_laf_center, get_laf_orientatio
 from torch import Tensor, nn
 
 from lmc_kornia.model.features import SIFT_STATS, features_for_matches
+from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
 
 
@@ -152,6 +154,10 @@ class LMCMatcher(nn.Module):
                     }
                 )
             data["image_feats"], data["geom_feats"] = features_for_matches(attrs[0], attrs[1], i0, i1)
+        side = self.refiner.net.conf.get("side_info") or []
+        if "ratio" in side or "mutual" in side:  # the weight reads the descriptors' evidence
+            ratio, mutual = descriptor_cues(desc1, desc2, idxs)
+            data.update({k: v for k, v in (("ratio", ratio), ("mutual", mutual)) if k in side})
         out = self.refiner(data)
         keep = out["inliers"]
         return out["inlier_probs"][keep, None], idxs[keep]

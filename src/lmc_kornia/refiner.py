@@ -34,6 +34,7 @@ from lmc_kornia.model.normalization import (
     normalize_with_image_size,
     normalize_with_intrinsics,
 )
+from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
 from lmc_kornia.model.weights import FORMAT_VERSION, load_checkpoint_file, resolve_weight
 
 
@@ -220,6 +221,10 @@ class LMCRefiner(nn.Module):
         hw1: Any = None,
         image_feats: Tensor | None = None,
         geom_feats: Tensor | None = None,
+        *,
+        ratio: Tensor | None = None,
+        mutual: Tensor | None = None,
+        match_scores: Tensor | None = None,
     ) -> Tensor:
         """Inlier logits of padded batches of matches.
 
@@ -228,6 +233,10 @@ class LMCRefiner(nn.Module):
             mask: :math:`(B, N)` bool real rows.
             K0, K1: :math:`(B, 3, 3)` (or (3, 3)) intrinsics, or hw0, hw1: ``(H, W)`` or :math:`(B, 2)`.
             image_feats, geom_feats: LMCNet-F inputs :math:`(B, N, 134)`, :math:`(B, N, 2)`.
+            ratio, mutual, match_scores: side information :math:`(B, N)` for weights trained
+                with it (``refiner.net.conf["side_info"]``; :mod:`lmc_kornia.model.side`):
+                Lowe's ``d1/d2`` and the mutual flag of descriptor matching, or a learned
+                matcher's confidence in [0, 1]. Coordinates-only weights ignore them.
 
         Returns:
             :math:`(B, N)` logits (0 on padding). Any N >= 1 works: with fewer than
@@ -252,13 +261,15 @@ class LMCRefiner(nn.Module):
         k0 = torch.where(m[..., None], kpts0, torch.zeros_like(kpts0))
         k1 = torch.where(m[..., None], kpts1, torch.zeros_like(kpts1))
         xs = self.normalize(k0, k1, K0, K1, hw0, hw1)
+        given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
+        side = side_tensor(self.net.conf["side_info"], given, xs, m)
         inputs = [t for t in (kpts0, kpts1, image_feats, geom_feats) if isinstance(t, Tensor)]
         if self.training or any(t.requires_grad for t in inputs):
-            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask)
+            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
         # inference (eval mode, inputs without gradients): no autograd graph is kept; at
         # N = 20000 that is the difference between 0.4 and 2.7 GB of peak memory
         with torch.no_grad():
-            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask)
+            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
 
     def probabilities(self, logits: Tensor) -> Tensor:
         """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
@@ -271,8 +282,9 @@ class LMCRefiner(nn.Module):
             data: ``keypoints0``, ``keypoints1`` :math:`(NC, 2)` pixels; optional
                 ``batch_indexes`` :math:`(NC,)` (default all 0), ``K0``/``K1``
                 :math:`(B, 3, 3)` or ``hw0``/``hw1`` ``(H, W)`` / :math:`(B, 2)`, and for
-                LMCNet-F ``image_feats`` :math:`(NC, 134)`, ``geom_feats`` :math:`(NC, 2)`.
-                Other keys (``confidence``, ``lafs0``, ...) are passed through untouched.
+                LMCNet-F ``image_feats`` :math:`(NC, 134)`, ``geom_feats`` :math:`(NC, 2)`, and
+                side information ``ratio``, ``mutual``, ``match_scores`` :math:`(NC,)` (see
+                :meth:`score`). Other keys (``confidence``, ``lafs0``, ...) are passed through untouched.
 
         Returns:
             a new dict: every input key, plus ``inlier_logits``, ``inlier_probs`` (float)
@@ -335,9 +347,13 @@ class LMCRefiner(nn.Module):
             return p
 
         feats = {}
-        for key in ("image_feats", "geom_feats"):
+        for key in ("image_feats", "geom_feats", *SIDE_CHANNELS):
             if data.get(key) is not None:
-                feats[key] = pad(data[key])
+                v = data[key]
+                if not isinstance(v, Tensor) or v.shape[0] != nc:
+                    shape = tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__
+                    raise ValueError(f"{key} must have {nc} rows (NC), one per match, got {shape}")
+                feats[key] = pad(v)
         logits = self.score(
             pad(k0),
             pad(k1),

@@ -216,6 +216,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "threshold_val_f1": threshold_f1,
         "batch_size": cfg.data.get("batch_size"),
         "max_steps": cfg.trainer.get("max_steps"),
+        # the per-match inputs the weight needs besides the coordinates (lmc_kornia.model.side)
+        "side_info": list(final.net.conf["side_info"]),
     }
     refiner.save_pretrained(out_dir / "lmc_refiner.pt", meta=meta)
     summary = {**meta, **_side_by_side(val_metrics, "val"), "etas": final.net.etas}

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from lmc_kornia.graph import laplacian_eigs
+from lmc_kornia.model.side import SIDE_CHANNELS
 
 
 def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = None) -> dict[str, Tensor]:
@@ -23,7 +24,8 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
     Args:
         items: dicts with ``xs`` :math:`(N_i, 4)`, ``labels`` :math:`(N_i,)` in {+1, −1, 0}
             and optionally ``virtual`` :math:`(V, 4)`, ``R`` (3, 3), ``t`` (3,), ``K0``, ``K1``,
-            ``hw`` (2,), ``image_feats`` :math:`(N_i, C)`, ``geom_feats`` :math:`(N_i, C)`.
+            ``hw`` (2,), ``image_feats`` :math:`(N_i, C)`, ``geom_feats`` :math:`(N_i, C)`,
+            side information ``ratio``, ``mutual``, ``match_scores`` :math:`(N_i,)`.
         eig: if given, ``{"k_e", "knn", "sigma", "min_weight", "laplacian"}``: eigenpairs are
             computed here (in the data workers) and added as ``eigvals``/``eigvecs``.
 
@@ -51,6 +53,12 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
             for i, it in enumerate(items):
                 f[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it[key]), dtype=torch.float32)
             out[key] = f
+    for key in SIDE_CHANNELS:  # per-match side information (B, N), 0 on padding
+        if all(it.get(key) is not None for it in items):
+            v = torch.zeros(b, n, dtype=torch.float32)
+            for i, it in enumerate(items):
+                v[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it[key], dtype=np.float32))
+            out[key] = v
     has_pose = torch.tensor([("R" in it and it["R"] is not None) for it in items])
     if bool(has_pose.any()):
         eye = np.eye(3)

@@ -38,15 +38,21 @@ class GraphInputNet(nn.Module):
         self.net = net.eval()
 
     def forward(
-        self,
-        xs: Tensor,
-        knn_idx: Tensor,
-        eigvals: Tensor,
-        eigvecs: Tensor,
-        image_feats: Tensor | None = None,
-        geom_feats: Tensor | None = None,
+        self, xs: Tensor, knn_idx: Tensor, eigvals: Tensor, eigvecs: Tensor, *extra: Tensor
     ) -> Tensor:
-        return self.net.forward_graph(xs, knn_idx, eigvals, eigvecs, image_feats, geom_feats)
+        # extra: the inputs of extra_inputs(net), in that order
+        given = dict(zip(extra_inputs(self.net), extra, strict=True))
+        return self.net.forward_graph(xs, knn_idx, eigvals, eigvecs, **given)
+
+
+def extra_inputs(net: LMCNet) -> list[str]:
+    """The exported program's inputs after ``xs, knn_idx, eigvals, eigvecs``, in order:
+    ``image_feats``, ``geom_feats`` (LMCNet-F), ``side`` (weights with side information)."""
+    c = net.conf
+    names = [
+        n for n, dim in (("image_feats", c["image_feats_dim"]), ("geom_feats", c["geom_feats_dim"])) if dim
+    ]
+    return names + (["side"] if c["side_info"] else [])
 
 
 def graph_inputs(net: LMCNet, xs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -90,9 +96,13 @@ def export_program(net: LMCNet, example: tuple[Tensor, ...]) -> torch.export.Exp
 
 
 def export_onnx(net: LMCNet, path: str | Path, example: tuple[Tensor, ...], opset: int = 18) -> Path:
-    """The network as an ONNX file (inputs ``xs, knn_idx, eigvals, eigvecs[, image_feats, geom_feats]``,
-    output ``logits``), through ``torch.export`` (``torch.onnx.export(dynamo=True)``)."""
-    names = ["xs", "knn_idx", "eigvals", "eigvecs", "image_feats", "geom_feats"][: len(example)]
+    """The network as an ONNX file (inputs ``xs, knn_idx, eigvals, eigvecs`` and
+    :func:`extra_inputs`, output ``logits``), through ``torch.onnx.export(dynamo=True)``."""
+    names = ["xs", "knn_idx", "eigvals", "eigvecs", *extra_inputs(net)]
+    if len(example) != len(names):
+        raise ValueError(
+            f"this network's exported inputs are {names}; the example has {len(example)} tensors"
+        )
     path = Path(path)
     with torch.no_grad():
         torch.onnx.export(

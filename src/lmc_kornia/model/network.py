@@ -36,6 +36,7 @@ from lmc_kornia.checks import (
 from lmc_kornia.graph import graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.layers import ContextNorm, LMCBlock, Smoother
 from lmc_kornia.model.ops import Conv1x1, MaskedBatchNorm, full_precision, widen
+from lmc_kornia.model.side import check_side_info
 
 
 def _cast(f: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -82,7 +83,8 @@ class LMCNet(nn.Module):
               learnable η of every CR-Layer), ``eig_method`` (see
               :func:`~lmc_kornia.graph.laplacian_eigenpairs`);
             - inputs: ``image_feats_dim`` (0, or 134 for LMCNet-F with SIFT),
-              ``geom_feats_dim`` (0, or 2);
+              ``geom_feats_dim`` (0, or 2), ``side_info`` (``[]``, or channels of
+              :data:`~lmc_kornia.model.side.SIDE_CHANNELS`: the matcher's per-match evidence);
             - ablations: ``use_lc``, ``use_cr`` (True): replaced by ContextNorm blocks.
 
     Example:
@@ -107,6 +109,7 @@ class LMCNet(nn.Module):
         "eig_method": "auto",
         "image_feats_dim": 0,
         "geom_feats_dim": 0,
+        "side_info": [],
         "use_lc": True,
         "use_cr": True,
     }
@@ -119,8 +122,9 @@ class LMCNet(nn.Module):
         self.conf = {**copy.deepcopy(self.default_conf), **conf}
         c = self.conf
         _check_conf(c)
+        c["side_info"] = check_side_info(c["side_info"])
         d = c["channels"]
-        self.geom_embed = Conv1x1(6 + c["geom_feats_dim"], d)
+        self.geom_embed = Conv1x1(6 + c["geom_feats_dim"] + 2 * len(c["side_info"]), d)
         self.geom_cn = ContextNorm(d)
         if c["image_feats_dim"]:
             self.image_embed = Conv1x1(c["image_feats_dim"], d)
@@ -158,6 +162,7 @@ class LMCNet(nn.Module):
         eigvals: Tensor | None = None,
         eigvecs: Tensor | None = None,
         mask: Tensor | None = None,
+        side: Tensor | None = None,
     ) -> Tensor:
         """Inlier logits of a batch of correspondences.
 
@@ -170,6 +175,8 @@ class LMCNet(nn.Module):
             eigvals, eigvecs: :math:`(B, k_e)`, :math:`(B, N, k_e)` precomputed eigenpairs
                 (``spectral="eig"``); computed on the fly when None.
             mask: :math:`(B, N)` bool, true for real rows of a padded batch.
+            side: :math:`(B, N, 2S)` side information, ``S = len(conf["side_info"])``
+                (:func:`~lmc_kornia.model.side.side_tensor` builds it from ``ratio``, ...).
 
         Returns:
             :math:`(B, N)` logits; padding rows are 0. The network computes in the dtype of its
@@ -197,9 +204,16 @@ class LMCNet(nn.Module):
                 f"this model was built with geom_feats_dim={c['geom_feats_dim']}: "
                 + ("pass geom_feats (B, N, C)" if c["geom_feats_dim"] else "do not pass geom_feats")
             )
+        side = _cast(side, dtype)
+        if bool(c["side_info"]) != (side is not None):
+            raise ValueError(
+                f"this model was built with side_info={c['side_info']}: "
+                + ("pass side (B, N, S)" if c["side_info"] else "do not pass side")
+            )
         check_features(image_feats, xs, "image_feats", c["image_feats_dim"] or None)
         check_features(geom_feats, xs, "geom_feats", c["geom_feats_dim"] or None)
-        for name, f in (("image_feats", image_feats), ("geom_feats", geom_feats)):
+        check_features(side, xs, "side", 2 * len(c["side_info"]) or None)
+        for name, f in (("image_feats", image_feats), ("geom_feats", geom_feats), ("side", side)):
             if f is not None:
                 check_finite_rows(f, m, name)
         xs = masked_fill_rows(xs, m)
@@ -246,7 +260,9 @@ class LMCNet(nn.Module):
             geom_feats = masked_fill_rows(geom_feats, m)
         if image_feats is not None:
             image_feats = masked_fill_rows(image_feats, m)
-        logits = self._network(xs, knn, smoother, knn_mask, image_feats, geom_feats)
+        if side is not None:
+            side = masked_fill_rows(side, m)
+        logits = self._network(xs, knn, smoother, knn_mask, image_feats, geom_feats, side)
         return logits * m.to(logits.dtype)
 
     def _network(
@@ -257,6 +273,7 @@ class LMCNet(nn.Module):
         mask: Tensor | None,
         image_feats: Tensor | None,
         geom_feats: Tensor | None,
+        side: Tensor | None = None,
     ) -> Tensor:
         """The layers of Fig. 3 on prepared inputs (no checks, no host synchronisation)."""
         x = xs.transpose(1, 2)
@@ -265,6 +282,8 @@ class LMCNet(nn.Module):
         parts = [x, smoother(motion, eta0) - motion]
         if geom_feats is not None:
             parts.append(geom_feats.transpose(1, 2))
+        if side is not None:
+            parts.append(side.transpose(1, 2))
         f = self.geom_cn(self.geom_embed(torch.cat(parts, 1)), mask)
         if image_feats is not None:
             f = f + self.image_cn(self.image_embed(image_feats.transpose(1, 2)), mask)
@@ -281,6 +300,7 @@ class LMCNet(nn.Module):
         eigvecs: Tensor,
         image_feats: Tensor | None = None,
         geom_feats: Tensor | None = None,
+        side: Tensor | None = None,
     ) -> Tensor:
         """Logits with the graph given, as pure tensor code: for ``torch.export``, ONNX, ``torch.compile``.
 
@@ -292,14 +312,15 @@ class LMCNet(nn.Module):
         Args:
             xs: :math:`(B, N, 4)`; knn_idx: :math:`(B, N, k)` neighbours (the node itself first,
                 :func:`~lmc_kornia.graph.knn_graph`); eigvals :math:`(B, k_e)`, eigvecs
-                :math:`(B, N, k_e)`; image_feats, geom_feats: LMCNet-F inputs.
+                :math:`(B, N, k_e)`; image_feats, geom_feats: LMCNet-F inputs; side: the side
+                information :math:`(B, N, 2S)`.
 
         Returns:
             :math:`(B, N)` logits, equal to :meth:`forward`'s on the same inputs.
         """
         k_lc = min(self.conf["knn"], knn_idx.shape[-1])
         smoother = Smoother(eigvals, eigvecs)
-        return self._network(xs, (knn_idx[..., :k_lc], None), smoother, None, image_feats, geom_feats)
+        return self._network(xs, (knn_idx[..., :k_lc], None), smoother, None, image_feats, geom_feats, side)
 
     @classmethod
     def from_official_checkpoint(

@@ -22,6 +22,7 @@ from lmc_kornia.evaluation.metrics import PairF1, PoseAUC, pose_from_weights
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
+from lmc_kornia.model.side import side_tensor
 from lmc_kornia.training.losses import balanced_bce, geometric_loss
 
 log = logging.getLogger(__name__)
@@ -116,6 +117,7 @@ class LMCLightningModule(L.LightningModule):
             eigvals=batch.get("eigvals"),
             eigvecs=batch.get("eigvecs"),
             mask=batch["mask"],
+            side=side_tensor(self.net.conf["side_info"], batch, batch["xs"], batch["mask"]),
         )
 
     def model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:

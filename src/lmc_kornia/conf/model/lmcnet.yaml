@@ -13,5 +13,6 @@ eta_init: 10.0
 eig_method: auto
 image_feats_dim: 0
 geom_feats_dim: 0
+side_info: []          # side information channels: [ratio, mutual] (descriptor matching), [match_scores] (learned matchers)
 use_lc: true
 use_cr: true

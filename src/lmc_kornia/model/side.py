@@ -1,0 +1,139 @@
+"""Side information: what the matcher knows about each match, as extra network inputs.
+
+Coordinates alone cannot tell a distinctive match from a look-alike; the descriptor's own
+evidence can (OANet's "side information"). A weight built with ``side_info`` reads, per match:
+
+- ``ratio``: Lowe's ratio ``d1 / d2`` of the best two descriptor distances, in [0, 1];
+- ``mutual``: 1 where the match is a mutual nearest neighbour, else 0;
+- ``match_scores``: a learned matcher's confidence in [0, 1] (LightGlue's ``scores``, LoFTR's
+  ``confidence``).
+
+Each channel is two more inputs of the geometry embedding (Fig. 3's first 1x1 convolution):
+its value where given (0 where not) and a "present" flag (1 where given, 0 where not). The
+flag is needed: ContextNorm blocks are residual (``x + Unit(Unit(x))``), so a flag, constant
+within an item, shifts every feature by a learned offset, which tells the network which kinds
+of evidence it has, and an absent ratio (0) does not read as a perfectly distinctive match
+(ratio 0). A channel not given (value and flag 0) contributes exactly nothing: the weight
+widened from a coordinates-only one with zero columns (``init_from``) starts as that weight.
+One network can thus serve descriptor matching (``ratio``, ``mutual``) and learned matchers
+(``match_scores``); :data:`SOURCES` says which sets of channels an input must give, and an input
+that gives none of its weight's sets is refused, naming what is missing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from lmc_kornia.checks import CHECKS
+
+#: every side channel, in the order of the embedding's input channels
+SIDE_CHANNELS = ("ratio", "mutual", "match_scores")
+#: the matchers' kinds and the channels each gives
+SOURCES = {"descriptor matching": ("ratio", "mutual"), "a learned matcher": ("match_scores",)}
+_HOW = {
+    "ratio": "ratio= (B, N): Lowe's d1/d2 of each match (LMCMatcher computes it from the descriptors)",
+    "mutual": "mutual= (B, N): 1 for mutual nearest neighbours (LMCMatcher computes it)",
+    "match_scores": "match_scores= (B, N): the learned matcher's confidence in [0, 1]",
+}
+
+
+def check_side_info(names: Sequence[str]) -> list[str]:
+    """The ``side_info`` option as a list in :data:`SIDE_CHANNELS` order; unknown names refused."""
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise ValueError(
+            f"LMCNet option side_info must be a list of names from {SIDE_CHANNELS}, got {names!r}"
+        )
+    unknown = sorted(set(names) - set(SIDE_CHANNELS))
+    if unknown:
+        raise ValueError(f"unknown side_info channels {unknown}; known: {list(SIDE_CHANNELS)}")
+    return [n for n in SIDE_CHANNELS if n in names]
+
+
+def accepted_sets(side_info: Sequence[str]) -> list[tuple[str, ...]]:
+    """The sets of channels an input may give to a weight with these ``side_info`` channels."""
+    return [s for s in (tuple(c for c in chans if c in side_info) for chans in SOURCES.values()) if s]
+
+
+def side_tensor(
+    side_info: Sequence[str], inputs: Mapping[str, Tensor | None], like: Tensor, mask: Tensor | None = None
+) -> Tensor | None:
+    """The network's side input :math:`(B, N, 2S)`, ``S = len(side_info)``, from per-match tensors.
+
+    Args:
+        side_info: the weight's channels (``LMCNet.conf["side_info"]``).
+        inputs: ``ratio``, ``mutual``, ``match_scores`` :math:`(B, N)` (None or missing: not given).
+        like: the correspondences :math:`(B, N, 4)` (shape, dtype, device).
+        mask: :math:`(B, N)` real rows (padding rows are not checked and become 0).
+
+    Returns:
+        None for a coordinates-only weight (side inputs it does not read are ignored), else
+        the ``S`` values (0 where not given, and on padding) then the ``S`` present flags.
+
+    Raises:
+        ValueError: the given channels are none of the weight's accepted sets (naming the
+            missing ones), a wrong shape, or values outside [0, 1] / NaN on real rows.
+    """
+    if not side_info:
+        return None
+    given = {k for k in side_info if inputs.get(k) is not None}
+    sets = accepted_sets(side_info)
+    if not any(given == set(s) for s in sets):
+        wants = " or ".join(
+            f"{' and '.join(s)} ({kind})"
+            for kind, s in zip(SOURCES, (tuple(c for c in ch if c in side_info) for ch in SOURCES.values()))
+            if s
+        )
+        best = min(sets, key=lambda s: len(set(s) - given))
+        missing = [c for c in best if c not in given]
+        extra = sorted(given - set(best))
+        raise ValueError(
+            f"this weight was trained with side information and needs {wants}; "
+            f"got {sorted(given) or 'none'}"
+            + (f"; missing: {'; '.join(_HOW[c] for c in missing)}" if missing else "")
+            + (f"; not given together with the others: {extra}" if extra and not missing else "")
+        )
+    b, n = like.shape[:2]
+    m = torch.ones(b, n, dtype=torch.bool, device=like.device) if mask is None else mask
+    cols, flags = [], []
+    for name in side_info:
+        v = inputs.get(name)
+        flags.append(like.new_full((b, n), float(v is not None)) * m)
+        if v is None:
+            cols.append(like.new_zeros(b, n))
+            continue
+        if not isinstance(v, Tensor) or tuple(v.shape) != (b, n):
+            shape = tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__
+            raise ValueError(f"{name} must have shape (B, N) = {(b, n)}, got {shape}")
+        v = v.to(device=like.device, dtype=like.dtype)
+        if CHECKS:
+            real = v[m]
+            if not bool(torch.isfinite(real).all()) or bool((real < 0).any()) or bool((real > 1).any()):
+                raise ValueError(f"{name} must hold values in [0, 1] on real rows (no NaN/Inf)")
+        cols.append(torch.where(m, v, torch.zeros_like(v)))
+    return torch.stack(cols + flags, -1)
+
+
+def descriptor_cues(desc0: Tensor, desc1: Tensor, idxs: Tensor) -> tuple[Tensor, Tensor]:
+    """``ratio`` and ``mutual`` :math:`(M,)` of matches ``idxs`` :math:`(M, 2)` between descriptors.
+
+    Args:
+        desc0, desc1: :math:`(N_0, D)`, :math:`(N_1, D)`; idxs: indices into them (kornia's
+            matcher output; each ``idxs[:, 0]`` matched to its nearest neighbour, as ``"nn"``,
+            ``"snn"``, ``"mnn"`` give).
+
+    Returns:
+        Lowe's ratio ``d1/d2`` of the best two L2 distances of each ``desc0`` row (1 where it
+        has no second neighbour or both are 0), and 1.0 where the match is mutual (else 0.0).
+    """
+    dm = torch.cdist(desc0.float(), desc1.float())
+    i0, i1 = idxs[:, 0].long(), idxs[:, 1].long()
+    if dm.shape[1] >= 2:
+        first, second = dm[i0].topk(2, dim=1, largest=False).values.unbind(1)
+        ratio = torch.where(second > 0, first / second.clamp_min(torch.finfo(second.dtype).tiny), 1.0)
+    else:
+        ratio = torch.ones(len(i0), device=dm.device)
+    mutual = (dm.argmin(0)[i1] == i0).float()
+    return ratio.clamp(0.0, 1.0), mutual

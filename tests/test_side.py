@@ -1,0 +1,160 @@
+"""Side information (ratio, mutual, match_scores) as network inputs: issue #25."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lmc_kornia import LMCNet, LMCRefiner
+from lmc_kornia.model.side import descriptor_cues, side_tensor
+from tests.helpers import coherent_motion
+
+SMALL = {"channels": 16, "clusters": 8, "num_blocks": 1, "k_e": 8}
+K = torch.tensor([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _pair(n=150, seed=0):
+    xs, _ = coherent_motion(n, 0.5, seed)
+    return xs[..., :2] * 300 + 320, xs[..., 2:] * 300 + 320
+
+
+def test_a_side_information_weight_names_what_is_missing():
+    r = LMCRefiner(side_info=["ratio", "mutual", "match_scores"], **SMALL).eval()
+    k0, k1 = _pair()
+    ratio, mutual = torch.rand(1, 150), (torch.rand(1, 150) > 0.5).float()
+    with pytest.raises(ValueError, match=r"ratio and mutual \(descriptor matching\) or match_scores") as err:
+        r.score(k0, k1, K0=K, K1=K)
+    assert "got none" in str(err.value)
+    with pytest.raises(ValueError, match=r"missing: mutual= \(B, N\)"):
+        r.score(k0, k1, K0=K, K1=K, ratio=ratio)
+    with pytest.raises(ValueError, match="not given together"):
+        r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual, match_scores=ratio)
+    assert r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual).shape == (1, 150)
+    assert r.score(k0, k1, K0=K, K1=K, match_scores=ratio).shape == (1, 150)
+    with pytest.raises(ValueError, match=r"ratio must hold values in \[0, 1\]"):
+        r.score(k0, k1, K0=K, K1=K, ratio=ratio + 1, mutual=mutual)
+    with pytest.raises(ValueError, match=r"ratio must hold values .*NaN"):
+        r.score(k0, k1, K0=K, K1=K, ratio=ratio.masked_fill(ratio > 0.5, float("nan")), mutual=mutual)
+    with pytest.raises(ValueError, match=r"mutual must have shape \(B, N\) = \(1, 150\)"):
+        r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual[0])
+    with pytest.raises(ValueError, match="unknown side_info channels"):
+        LMCNet(side_info=["lowe"])
+
+
+def test_coordinates_only_weights_ignore_side_information():
+    r = LMCRefiner(**SMALL).eval()
+    k0, k1 = _pair()
+    a = r.score(k0, k1, K0=K, K1=K)
+    b = r.score(k0, k1, K0=K, K1=K, ratio=torch.rand(1, 150), mutual=torch.ones(1, 150))
+    assert torch.equal(a, b)
+    assert side_tensor([], {"ratio": torch.rand(1, 3)}, torch.zeros(1, 3, 4)) is None
+
+
+def test_absent_channels_change_nothing_and_a_weight_widened_from_zero_is_its_source():
+    # the encoding's decision (model/side.py): value and "present" flag per channel; a channel
+    # not given (both 0) adds exactly nothing, a constant flag shifts the residual features
+    torch.manual_seed(0)
+    base = LMCNet(**SMALL).double().eval()
+    side = LMCNet(side_info=["ratio", "mutual", "match_scores"], **SMALL).double().eval()
+    sd = base.state_dict()
+    w = sd["geom_embed.weight"]
+    sd["geom_embed.weight"] = torch.cat([w, w.new_zeros(w.shape[0], 6, *w.shape[2:])], 1)
+    side.load_state_dict(sd)
+    xs, _ = coherent_motion(200, 0.4, 1, torch.float64)
+    ref = base(xs)
+    given = {
+        "ratio": torch.rand(1, 200, dtype=torch.float64),
+        "mutual": torch.ones(1, 200, dtype=torch.float64),
+    }
+    s = side_tensor(side.conf["side_info"], given, xs)
+    assert s.shape == (1, 200, 6) and torch.equal(
+        s[..., 3:], torch.tensor([1.0, 1.0, 0.0]).expand(1, 200, 3).double()
+    )
+    assert torch.allclose(side(xs, side=s), ref, atol=1e-10)  # zero columns: the source weight
+    with torch.no_grad():
+        side.geom_embed.weight[:, 6:] = torch.randn_like(side.geom_embed.weight[:, 6:])
+    assert torch.allclose(side(xs, side=torch.zeros(1, 200, 6, dtype=torch.float64)), ref, atol=1e-10)
+    flags_only = torch.cat([torch.zeros(1, 200, 3), torch.ones(1, 200, 3)], -1).double()
+    assert not torch.allclose(side(xs, side=flags_only), ref, atol=1e-3)  # the flags are read
+    assert not torch.allclose(side(xs, side=s), side(xs, side=flags_only), atol=1e-3)  # the values too
+
+
+def test_the_dict_api_takes_side_information_per_match_and_batches_equal_single_calls():
+    r = LMCRefiner(side_info=["ratio", "mutual"], **SMALL).eval()
+    pairs = [_pair(120, 0), _pair(90, 1)]
+    g = torch.Generator().manual_seed(0)
+    cues = [(torch.rand(n, generator=g), (torch.rand(n, generator=g) > 0.5).float()) for n in (120, 90)]
+    singles = []
+    for (k0, k1), (ra, mu) in zip(pairs, cues):
+        d = {
+            "keypoints0": k0[0],
+            "keypoints1": k1[0],
+            "K0": K[None],
+            "K1": K[None],
+            "ratio": ra,
+            "mutual": mu,
+        }
+        singles.append(r(d)["inlier_logits"])
+    batch = {
+        "keypoints0": torch.cat([p[0][0] for p in pairs]),
+        "keypoints1": torch.cat([p[1][0] for p in pairs]),
+        "batch_indexes": torch.cat([torch.zeros(120), torch.ones(90)]).long(),
+        "K0": K[None],
+        "K1": K[None],
+        "ratio": torch.cat([c[0] for c in cues]),
+        "mutual": torch.cat([c[1] for c in cues]),
+    }
+    out = r(batch)["inlier_logits"]
+    assert torch.allclose(out, torch.cat(singles), atol=1e-4)
+    with pytest.raises(ValueError, match="ratio must have 210 rows"):
+        r({**batch, "ratio": batch["ratio"][:5]})
+
+
+def test_descriptor_cues_are_those_the_training_caches_store():
+    from lmc_kornia.twoview.matching import match_attributes
+
+    g = torch.Generator().manual_seed(0)
+    d0, d1 = torch.rand(300, 32, generator=g), torch.rand(250, 32, generator=g)
+    m = match_attributes({"desc": d0}, {"desc": d1}, "nn")
+    ratio, mutual = descriptor_cues(d0, d1, torch.from_numpy(m["idx"]))
+    assert np.allclose(ratio.numpy(), m["ratio"], atol=1e-5)
+    assert np.array_equal(mutual.numpy() > 0, m["mutual"])
+
+
+def test_lmc_matcher_feeds_the_descriptors_cues_to_a_side_information_weight(tmp_path):
+    from lmc_kornia import LMCMatcher
+
+    r = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.0, **SMALL)
+    path = r.save_pretrained(tmp_path / "w.pt") or tmp_path / "w.pt"
+    loaded = LMCRefiner.from_pretrained(path)
+    assert loaded.net.conf["side_info"] == ["ratio", "mutual"]  # recorded in the weight
+    g = torch.Generator().manual_seed(0)
+    d1, d2 = torch.rand(100, 128, generator=g), torch.rand(120, 128, generator=g)
+    lafs1 = torch.cat([torch.eye(2).repeat(1, 100, 1, 1), torch.rand(1, 100, 2, 1, generator=g) * 400], -1)
+    lafs2 = torch.cat([torch.eye(2).repeat(1, 120, 1, 1), torch.rand(1, 120, 2, 1, generator=g) * 400], -1)
+    scores, idxs = LMCMatcher(loaded, threshold=0.0)(d1, d2, lafs1, lafs2, hw1=(480, 640), hw2=(480, 640))
+    assert idxs.shape == (100, 2) and scores.shape == (100, 1)
+
+
+def test_training_batches_carry_the_side_channels_the_model_reads(tmp_path):
+    from lmc_kornia.data import pad_collate
+    from lmc_kornia.training.module import LMCLightningModule
+
+    items = []
+    for n in (50, 30):
+        xs, labels = coherent_motion(n, 0.5, n)
+        items.append(
+            {
+                "xs": xs[0].numpy(),
+                "labels": labels[0].numpy() * 2.0 - 1,
+                "ratio": np.full(n, 0.5),
+                "mutual": np.ones(n),
+            }
+        )
+    batch = pad_collate(items)
+    assert batch["ratio"].shape == (2, 50) and float(batch["ratio"][1, 30:].abs().sum()) == 0
+    module = LMCLightningModule(model={**SMALL, "side_info": ["ratio", "mutual"]}, lmf=None)
+    assert module(batch).shape == (2, 50)
+    with pytest.raises(ValueError, match="missing: mutual"):
+        module({k: v for k, v in batch.items() if k != "mutual"})
