@@ -300,3 +300,29 @@ def test_hloc_filter_filters_a_pair_listed_in_both_orders_once(data_dir, tmp_pat
     key = "db-0001.jpg/db-0006.jpg"
     with h5py.File(tmp_path / "a.h5") as fa, h5py.File(tmp_path / "b.h5") as fb:
         assert np.array_equal(fa[key]["matches0"], fb[key]["matches0"])
+
+
+def test_evaluate_merge_refuses_shards_of_other_settings_and_its_own_shard_as_output(tmp_path):
+    # R6: shards run with other checkpoints, thresholds or max_pairs were joined into one row;
+    # R12: merge into a shard's folder overwrote that shard
+    from lmc_kornia.evaluate import evaluate
+    from tests.helpers import eval_cfg
+
+    common = ["progress=false", "plots=false", "visualize=0", "pruners=[none,lmf]"]
+    evaluate(eval_cfg([*common, "max_pairs=4", "shard=0/2", f"output_dir={tmp_path / 'a'}"]))
+    evaluate(eval_cfg([*common, "max_pairs=6", "shard=1/2", f"output_dir={tmp_path / 'b'}"]))
+    evaluate(eval_cfg([*common, "max_pairs=4", "shard=1/2", f"output_dir={tmp_path / 'c'}"]))
+    with pytest.raises(ValueError, match=r"shard 1/2 ran with other settings .*max_pairs: 4 vs 6"):
+        evaluate(
+            eval_cfg([*common, f"merge=[{tmp_path / 'a'},{tmp_path / 'b'}]", f"output_dir={tmp_path / 'm'}"])
+        )
+    before = (tmp_path / "a" / "results.json").read_bytes()
+    with pytest.raises(ValueError, match="holds one of the shards' results"):
+        evaluate(
+            eval_cfg([*common, f"merge=[{tmp_path / 'a'},{tmp_path / 'c'}]", f"output_dir={tmp_path / 'a'}"])
+        )
+    assert (tmp_path / "a" / "results.json").read_bytes() == before
+    evaluate(
+        eval_cfg([*common, f"merge=[{tmp_path / 'a'},{tmp_path / 'c'}]", f"output_dir={tmp_path / 'm'}"])
+    )
+    assert (tmp_path / "m" / "results.json").is_file()

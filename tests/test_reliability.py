@@ -506,3 +506,75 @@ def test_merges_that_cannot_be_done_say_why(tmp_path):
     with pytest.raises(ValueError, match=r"other.h5: settings kind: 'test' in the first, 'other' now"):
         merge_caches([a, other], tmp_path / "o.h5")
     assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_few_large_batch_ids_pad_only_the_items_that_have_matches():
+    # R8: 10 matches at id 10000 made 10001 padded items (108 s, 3.8 GB); id 100000 ran out of memory
+    import time
+
+    r = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4, normalization="image").eval()
+    g = torch.Generator().manual_seed(0)
+    k = torch.rand(20, 2, generator=g) * 400
+    start = time.perf_counter()
+    far = r(
+        {
+            "keypoints0": k,
+            "keypoints1": k + 1,
+            "batch_indexes": torch.full((20,), 100000),
+            "hw0": (480, 640),
+            "hw1": (480, 640),
+        }
+    )
+    assert time.perf_counter() - start < 30  # was out of memory
+    near = r({"keypoints0": k, "keypoints1": k + 1, "hw0": (480, 640), "hw1": (480, 640)})
+    assert torch.allclose(far["inlier_logits"], near["inlier_logits"], atol=1e-6)
+    # per-item K rows follow their ids when ids are skipped
+    K = torch.tensor([[500.0, 0, 200], [0, 500, 200], [0, 0, 1]]).repeat(3, 1, 1)
+    K[2, 0, 0] = K[2, 1, 1] = 900.0
+    rk = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4).eval()
+    bi = torch.tensor([0] * 10 + [2] * 10)
+    both = rk({"keypoints0": k, "keypoints1": k + 1, "batch_indexes": bi, "K0": K, "K1": K})["inlier_logits"]
+    second = rk({"keypoints0": k[10:], "keypoints1": k[10:] + 1, "K0": K[2:], "K1": K[2:]})["inlier_logits"]
+    assert torch.allclose(both[10:], second, atol=1e-5)
+
+
+def test_lmc_matcher_checks_its_threshold_and_leaves_the_callers_refiner_alone():
+    # R17
+    from lmc_kornia import LMCMatcher
+
+    r = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4)
+    m = LMCMatcher(r, threshold=0.1)
+    assert m.refiner.threshold == 0.1 and r.threshold == 0.95
+    for bad in (5, -1):
+        with pytest.raises(ValueError, match="must be in \\[0, 1\\]"):
+            LMCMatcher(r, threshold=bad)
+
+
+def test_weights_with_nan_values_or_a_bad_config_are_refused_by_name(tmp_path):
+    # R19: NaN weights loaded and kept 0 matches silently; R18: a config that is not a dict
+    r = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4)
+    ck = r.checkpoint_dict()
+    ck["state_dict"]["predictor.weight"] = torch.full_like(ck["state_dict"]["predictor.weight"], float("nan"))
+    with pytest.raises(ValueError, match=r"w.pt: 1 weight tensor\(s\) hold NaN .*predictor.weight"):
+        LMCRefiner.from_checkpoint_dict(ck, source="w.pt")
+    with pytest.raises(ValueError, match="'config' must be a dict"):
+        LMCRefiner.from_checkpoint_dict({"config": [1], "state_dict": {}}, source="w.pt")
+
+
+def test_training_settings_that_fail_late_are_refused_up_front(tmp_path):
+    # R16: rerunning into a finished run's folder overwrote its last.ckpt; R18: val_check_interval=0
+    # ended in a ZeroDivisionError, max_steps=0 wrote a refiner that never trained
+    from lmc_kornia.train import run
+    from tests.helpers import TINY, train_cfg
+
+    (tmp_path / "done" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "done" / "checkpoints" / "last.ckpt").write_bytes(b"a finished run")
+    with pytest.raises(ValueError, match=r"holds a training run .*resume it with ckpt_path="):
+        run(train_cfg([*TINY, "trainer.max_steps=2"], tmp_path / "done"))
+    assert (tmp_path / "done" / "checkpoints" / "last.ckpt").read_bytes() == b"a finished run"
+    for bad, msg in (
+        ("trainer.val_check_interval=0", "val_check_interval must be > 0"),
+        ("trainer.max_steps=0", "max_steps must be a positive int"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            run(train_cfg([*TINY, bad], tmp_path / "new"))

@@ -68,6 +68,7 @@ from lmc_kornia.evaluation.report import (
 )
 from lmc_kornia.evaluation.robustness import robustness
 from lmc_kornia.evaluation.stage_cache import StageCache
+from lmc_kornia.files import write_text_atomic
 from lmc_kornia.runtime import tune_malloc
 from lmc_kornia.twoview.drawing import draw_matches
 from lmc_kornia.twoview.estimators import PairPose, make_estimator
@@ -217,7 +218,7 @@ def check_config(cfg: DictConfig) -> None:
 def _write_report(out: Path, name: str, summary: dict[str, dict[str, Any]], pairs: int) -> None:
     table = markdown_table(summary)
     print(f"\n{name}: {pairs} pairs\n{table}")
-    (out / "results.md").write_text(table + "\n")
+    write_text_atomic(out / "results.md", table + "\n")
 
 
 def merge(cfg: DictConfig) -> dict[str, Any]:
@@ -233,6 +234,8 @@ def merge(cfg: DictConfig) -> dict[str, Any]:
     rows, info = merge_shard_results(docs)
     summary = {name: summarize(r) for name, r in rows.items()}
     out = Path(cfg.output_dir)
+    if any(p.parent.resolve() == out.resolve() for p in paths):
+        raise ValueError(f"merge: output_dir={out} holds one of the shards' results; choose another folder")
     out.mkdir(parents=True, exist_ok=True)
     errs = {n: [p["pose_err"] for p in r if "pose_err" in p] for n, r in rows.items()}
     if cfg.plots and any(errs.values()):
@@ -244,7 +247,7 @@ def merge(cfg: DictConfig) -> dict[str, Any]:
         "stages": [d.get("stages", {}) for d in docs],
         "results": {name: {**summary[name], "per_pair": rows[name]} for name in rows},
     }
-    (out / "results.json").write_text(json.dumps(finite_json(doc), indent=2, default=json_default))
+    write_text_atomic(out / "results.json", json.dumps(finite_json(doc), indent=2, default=json_default))
     _write_report(out, info["dataset"], summary, info["pairs"])
     return summary
 
@@ -290,7 +293,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         "figures": drawn,
         **extra,
     }
-    (out / "results.json").write_text(json.dumps(finite_json(doc), indent=2, default=json_default))
+    write_text_atomic(out / "results.json", json.dumps(finite_json(doc), indent=2, default=json_default))
     _write_report(out, dataset_name(cfg), summary, len(records))
     return summary
 

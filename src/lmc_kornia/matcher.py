@@ -19,6 +19,7 @@ given, else the reference statistics' mean). A weight trained with side informat
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import Any
 
@@ -68,9 +69,15 @@ class LMCMatcher(nn.Module):
         pseudo_focal: float = 1.0,
     ) -> None:
         super().__init__()
-        self.refiner = (
-            pretrained if isinstance(pretrained, LMCRefiner) else LMCRefiner.from_pretrained(pretrained)
-        )
+        if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
+            raise ValueError(f"threshold is on the inlier probability and must be in [0, 1], got {threshold}")
+        if isinstance(pretrained, LMCRefiner):
+            # a shallow copy with its own threshold: the caller's refiner is left as it is
+            refiner = copy.copy(pretrained)
+            refiner._modules = dict(pretrained._modules)
+        else:
+            refiner = LMCRefiner.from_pretrained(pretrained)
+        self.refiner = refiner
         if threshold is not None:
             self.refiner.threshold = float(threshold)
         self.matcher = DescriptorMatcher(match_mode, th)

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from lmc_kornia.checks import check_finite_rows, check_mask
+from lmc_kornia.files import atomic_path
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.normalization import (
     NORMALIZATIONS,
@@ -131,6 +132,16 @@ class LMCRefiner(nn.Module):
         if not {"config", "state_dict"} <= set(ckpt):
             raise ValueError(f"{source}: not an lmc_kornia checkpoint (needs 'config' and 'state_dict' keys)")
         cfg = ckpt["config"]
+        if not isinstance(cfg, Mapping) or not isinstance(cfg.get("model", {}), Mapping):
+            raise ValueError(f"{source}: the checkpoint's 'config' must be a dict with a 'model' dict")
+        bad = [
+            k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and not bool(v.isfinite().all())
+        ]
+        if bad:
+            raise ValueError(
+                f"{source}: {len(bad)} weight tensor(s) hold NaN or Inf values (e.g. {bad[0]}): a "
+                "diverged or corrupt training run; use another checkpoint"
+            )
         if int(cfg.get("format_version", FORMAT_VERSION)) > FORMAT_VERSION:
             raise ValueError(
                 f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}"
@@ -165,10 +176,12 @@ class LMCRefiner(nn.Module):
         }
 
     def save_pretrained(self, path: str | os.PathLike, meta: Mapping[str, Any] | None = None) -> Path:
-        """Write :meth:`checkpoint_dict` to ``path`` (loadable with ``weights_only=True``)."""
+        """Write :meth:`checkpoint_dict` to ``path`` (loadable with ``weights_only=True``),
+        atomically: a kill or a full disk during the write leaves a previous file intact."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(self.checkpoint_dict(meta), path)
+        with atomic_path(path) as tmp:
+            torch.save(self.checkpoint_dict(meta), tmp)
         return path
 
     # ------------------------------------------------------------------ scoring
@@ -322,17 +335,21 @@ class LMCRefiner(nn.Module):
         if bool((bidx < 0).any()):
             raise ValueError("batch_indexes must be >= 0")
         b = int(bidx.max()) + 1
-        counts = torch.bincount(bidx, minlength=b)
+        # the items that have matches, in order: a batch of a few large ids pads only those
+        ids, bidx = torch.unique(bidx, sorted=True, return_inverse=True)
+        counts = torch.bincount(bidx)
+        per_item: dict[str, Any] = {}
         for key in ("K0", "K1", "hw0", "hw1"):
             v = data.get(key)
             rows = v.shape[0] if isinstance(v, Tensor) and v.dim() == (3 if key[0] == "K" else 2) else None
             if rows is not None and rows not in (1, b):
-                empty = (counts == 0).nonzero().flatten().tolist()
-                gap = f" (items {empty} have no matches)" if empty else ""
+                gap = f" (only {len(ids)} ids have matches)" if len(ids) < b else ""
                 raise ValueError(
                     f"{key} has {rows} rows but batch_indexes run 0..{b - 1}{gap}: give one row per item "
                     f"(B = {b}) or a single one for all"
                 )
+            per_item[key] = v[ids.to(v.device)] if rows == b and rows > 1 else v
+        b = len(ids)
         n = int(counts.max())
         order = torch.argsort(bidx, stable=True)
         starts = torch.cumsum(counts, 0) - counts
@@ -358,10 +375,10 @@ class LMCRefiner(nn.Module):
             pad(k0),
             pad(k1),
             mask,
-            K0=data.get("K0"),
-            K1=data.get("K1"),
-            hw0=data.get("hw0"),
-            hw1=data.get("hw1"),
+            K0=per_item["K0"],
+            K1=per_item["K1"],
+            hw0=per_item["hw0"],
+            hw1=per_item["hw1"],
             **feats,
         )
         flat = logits[bidx, pos]

@@ -40,6 +40,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
+from lmc_kornia.files import write_text_atomic
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import tune_malloc
 from lmc_kornia.training.module import LMCLightningModule
@@ -137,6 +138,27 @@ def _virtual_only_if_used(datamodule: Any, cfg: DictConfig) -> None:
         )
 
 
+def check_run_config(cfg: DictConfig, out_dir: Path) -> None:
+    """Refuse, before any work, settings that would fail late or silently (each named).
+
+    A run directory that holds a run's ``checkpoints/last.ckpt`` is not trained into again
+    without ``ckpt_path=`` (that would overwrite the finished run's resume point).
+    """
+    last = out_dir / "checkpoints" / "last.ckpt"
+    if last.exists() and not cfg.get("ckpt_path"):
+        raise ValueError(
+            f"{out_dir} holds a training run ({last}): resume it with ckpt_path={last}, "
+            "or train into another folder (hydra.run.dir=...)"
+        )
+    t = cfg.trainer
+    max_steps = t.get("max_steps")
+    if max_steps is not None and (not isinstance(max_steps, int) or max_steps == 0 or max_steps < -1):
+        raise ValueError(f"trainer.max_steps must be a positive int (or -1), got {max_steps!r}")
+    vci = t.get("val_check_interval")
+    if vci is not None and (isinstance(vci, bool) or not isinstance(vci, int | float) or vci <= 0):
+        raise ValueError(f"trainer.val_check_interval must be > 0 (steps, or a fraction), got {vci!r}")
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Train, validate the best checkpoint, write ``lmc_refiner.pt`` and ``summary.json``.
 
@@ -144,6 +166,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         the summary dict.
     """
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    check_run_config(cfg, out_dir)
     L.seed_everything(cfg.seed, workers=True)
     datamodule = instantiate(cfg.data, _convert_="all")  # plain lists and dicts for the library
     _virtual_only_if_used(datamodule, cfg)
@@ -223,7 +246,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     summary = {**meta, **_side_by_side(val_metrics, "val"), "etas": final.net.etas}
     if test_metrics:
         summary["test"] = _side_by_side(test_metrics, "test")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2))
     log.info("summary: %s", json.dumps(summary))
     return summary
 
@@ -240,7 +263,8 @@ def main(cfg: DictConfig) -> None:
     try:
         run(cfg)
     except SIGTERMException:
-        log.warning("terminated: checkpoints/last.ckpt holds the state reached; resume with ckpt_path=<it>")
+        last = Path(HydraConfig.get().runtime.output_dir) / "checkpoints" / "last.ckpt"
+        log.warning("terminated: the state reached is in %s; resume with ckpt_path=%s", last, last)
         sys.exit(128 + signal.SIGTERM)
 
 

@@ -21,6 +21,7 @@ import torch
 from tqdm import tqdm
 
 from lmc_kornia.evaluation.metrics import pose_auc, pose_error_deg, pose_map, prf
+from lmc_kornia.files import atomic_path
 from lmc_kornia.twoview.estimators import PairPose, calibrated
 from lmc_kornia.twoview.pruners import Pruner, Record
 
@@ -94,6 +95,23 @@ def summarize(per_pair: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
+#: config keys that differ between the shards of one evaluation
+_PER_SHARD = ("shard", "output_dir", "progress", "merge", "hydra", "visualize", "plots", "cache_dir")
+
+
+def _shard_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A shard's config flattened to ``a.b`` keys, without those that may differ per shard."""
+    out: dict[str, Any] = {}
+    for k, v in config.items():
+        if not prefix and k in _PER_SHARD:
+            continue
+        if isinstance(v, dict):
+            out.update(_shard_settings(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def merge_shard_results(docs: list[dict[str, Any]]) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
     """The per-pair rows of the ``results.json`` of ``evaluate shard=i/n`` runs, joined in pair order.
 
@@ -131,6 +149,15 @@ def merge_shard_results(docs: list[dict[str, Any]]) -> tuple[dict[str, list[dict
     pruners = [list(d["results"]) for d in docs]
     if any(p != pruners[0] for p in pruners):
         raise ValueError(f"the shards ran different pruners: {pruners}")
+    settings = [_shard_settings(d.get("config") or {}) for d in docs]
+    for d, s in zip(docs[1:], settings[1:]):
+        diff = sorted(k for k in set(s) | set(settings[0]) if s.get(k) != settings[0].get(k))
+        if diff:
+            shown = "; ".join(f"{k}: {settings[0].get(k)!r} vs {s.get(k)!r}" for k in diff[:5])
+            raise ValueError(
+                f"shard {d['shard'][0]}/{n} ran with other settings than shard {docs[0]['shard'][0]}/{n} "
+                f"({shown}): merge only shards of one evaluation"
+            )
     rows: dict[str, list[dict[str, Any]]] = {}
     for name in pruners[0]:
         joined = [r for d in docs for r in d["results"][name]["per_pair"]]
@@ -196,7 +223,8 @@ def plot_pose_accuracy(results: dict[str, list[float]], path: Path, max_deg: flo
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 

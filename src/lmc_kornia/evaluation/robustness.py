@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from lmc_kornia.evaluation.report import score_pruners
+from lmc_kornia.files import atomic_path, write_text_atomic
 from lmc_kornia.twoview.geometry import normalize_matches
 from lmc_kornia.twoview.pruners import Pruner, Record
 
@@ -111,7 +112,7 @@ def robustness(
                 )
         by_ratio[name] = rows
     result = {"extra_outliers": by_fraction, "by_outlier_ratio": by_ratio, "pairs": len(labelled)}
-    (out_dir / "robustness.json").write_text(json.dumps(result, indent=2))
+    write_text_atomic(out_dir / "robustness.json", json.dumps(result, indent=2))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,6 +134,7 @@ def robustness(
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(out_dir / "robustness.png", dpi=120)
+    with atomic_path(out_dir / "robustness.png") as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     return result

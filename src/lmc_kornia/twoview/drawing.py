@@ -8,6 +8,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from lmc_kornia.files import atomic_path
+
 
 def _side_by_side(i0: np.ndarray, i1: np.ndarray) -> np.ndarray:
     h = max(i0.shape[0], i1.shape[0])
@@ -40,7 +42,9 @@ def draw_matches(rec: dict[str, Any], kept: np.ndarray, path: str | Path, max_li
         cv2.line(canvas, (int(x0), int(y0)), (int(x1 + i0.shape[1]), int(y1)), color, thick, cv2.LINE_AA)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), canvas)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), canvas):
+            raise OSError(f"could not write {path}")
     return True
 
 
@@ -81,6 +85,7 @@ def draw_probabilities(
         ax.set_title(title)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return path
