@@ -382,7 +382,7 @@ def test_lr_schedule_matches_reference():
     assert step_decay(10**7, 200_000, 20_000, 0.5, 1e-3, 1e-5) == pytest.approx(1e-2)
 
 
-@pytest.mark.parametrize("script", ["lmc-train", "lmc-eval"])
+@pytest.mark.parametrize("script", ["lmc-train", "lmc-eval", "lmc-prepare", "lmc-hloc-filter"])
 def test_console_scripts_find_the_packaged_configs(script, tmp_path):
     import shutil
 
@@ -391,7 +391,10 @@ def test_console_scripts_find_the_packaged_configs(script, tmp_path):
         pytest.skip(f"{script} is not installed")
     res = subprocess.run([exe, "--cfg", "job"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert "_target_: lmc_kornia.data.SyntheticDataModule" in res.stdout
+    if script == "lmc-train":
+        assert "_target_: lmc_kornia.data.SyntheticDataModule" in res.stdout
+    helped = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert helped.returncode == 0 and "python -m lmc_kornia." in helped.stdout, helped.stderr[-2000:]
 
 
 def test_repository_conf_is_the_packaged_conf():

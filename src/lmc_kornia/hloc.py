@@ -18,9 +18,15 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 import torch
+
+try:
+    import h5py
+except ModuleNotFoundError as err:  # not a core dependency
+    raise ModuleNotFoundError(
+        'lmc_kornia.hloc reads HDF5 files with h5py: pip install "lmc_kornia[hloc]"'
+    ) from err
 
 from lmc_kornia.files import atomic_path
 from lmc_kornia.model.side import descriptor_cues

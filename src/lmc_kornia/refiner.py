@@ -36,7 +36,7 @@ from lmc_kornia.model.normalization import (
     normalize_with_intrinsics,
 )
 from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
-from lmc_kornia.model.weights import FORMAT_VERSION, load_checkpoint_file, resolve_weight
+from lmc_kornia.model.weights import FORMAT_VERSION, known_weights, load_checkpoint_file, resolve_weight
 
 
 def _as_hw(hw: Any, b: int, name: str, device: torch.device) -> Tensor:
@@ -87,6 +87,11 @@ class LMCRefiner(nn.Module):
         self.meta: dict[str, Any] = {}
         if pretrained is None:
             self.net = LMCNet(**model_conf)
+        elif model_conf:
+            raise ValueError(
+                f"LMCRefiner({pretrained!r}, ...): a pretrained weight fixes the architecture; "
+                f"options {sorted(model_conf)} cannot be applied to it"
+            )
         else:
             other = type(self).from_pretrained(pretrained)
             self.net, self.normalization, self.meta = other.net, other.normalization, other.meta
@@ -96,9 +101,15 @@ class LMCRefiner(nn.Module):
     # ------------------------------------------------------------------ weights
     @classmethod
     def from_pretrained(
-        cls, name_or_path: str | os.PathLike, map_location: str | torch.device = "cpu"
+        cls,
+        name_or_path: str | os.PathLike,
+        map_location: str | torch.device = "cpu",
+        device: str | torch.device | None = None,
     ) -> LMCRefiner:
         """Load a named weight, our plain checkpoint or the authors' checkpoint; strict.
+
+        ``device=`` (kornia's spelling) moves the refiner there after loading. Names also take
+        the ``torch.hub`` spelling (``pose_v2`` for ``pose-v2``).
 
         Raises:
             ValueError: unknown name (the message lists the known ones), a file of neither
@@ -109,7 +120,13 @@ class LMCRefiner(nn.Module):
             ckpt = torch.hub.load_state_dict_from_url(src, map_location=map_location, weights_only=True)
         else:
             ckpt = load_checkpoint_file(src, map_location)
-        return cls.from_checkpoint_dict(ckpt, source=str(src))
+        ref = cls.from_checkpoint_dict(ckpt, source=str(src))
+        return ref.to(device) if device is not None else ref
+
+    @staticmethod
+    def available_weights() -> list[str]:
+        """The names :meth:`from_pretrained` loads offline (the shipped weights)."""
+        return known_weights()
 
     @classmethod
     def from_checkpoint_dict(cls, ckpt: Mapping[str, Any], source: str = "<dict>") -> LMCRefiner:
@@ -274,6 +291,12 @@ class LMCRefiner(nn.Module):
         k0 = torch.where(m[..., None], kpts0, torch.zeros_like(kpts0))
         k1 = torch.where(m[..., None], kpts1, torch.zeros_like(kpts1))
         xs = self.normalize(k0, k1, K0, K1, hw0, hw1)
+        if self.net.conf["image_feats_dim"] and image_feats is None:
+            raise ValueError(
+                "this is an LMCNet-F weight: it needs the descriptor features image_feats/geom_feats; "
+                "use LMCMatcher (it builds them from descriptors and LAFs), or build them with "
+                "lmc_kornia.model.features.features_for_matches"
+            )
         given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
         side = side_tensor(self.net.conf["side_info"], given, xs, m)
         inputs = [t for t in (kpts0, kpts1, image_feats, geom_feats) if isinstance(t, Tensor)]
@@ -311,7 +334,13 @@ class LMCRefiner(nn.Module):
         for key, k in (("keypoints0", k0), ("keypoints1", k1)):
             if not isinstance(k, Tensor) or k.dim() != 2 or k.shape[-1] != 2:
                 shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
-                raise ValueError(f"{key} must have shape (NC, 2), got {shape}")
+                hint = (
+                    ": batched (B, N, 2) features with matches0/matches (LightGlue, glue-factory) become "
+                    "this dict with lmc_kornia.adapters.from_lightglue(feats0, feats1, matches01)"
+                    if isinstance(k, Tensor) and k.dim() == 3
+                    else ""
+                )
+                raise ValueError(f"{key} must have shape (NC, 2), got {shape}{hint}")
         if k0.shape != k1.shape:
             raise ValueError(
                 f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}"
@@ -343,7 +372,8 @@ class LMCRefiner(nn.Module):
             v = data.get(key)
             rows = v.shape[0] if isinstance(v, Tensor) and v.dim() == (3 if key[0] == "K" else 2) else None
             if rows is not None and rows not in (1, b):
-                gap = f" (only {len(ids)} ids have matches)" if len(ids) < b else ""
+                empty = sorted(set(range(b)) - set(ids.tolist()))
+                gap = f" (items {empty[:10]} have no matches)" if empty else ""
                 raise ValueError(
                     f"{key} has {rows} rows but batch_indexes run 0..{b - 1}{gap}: give one row per item "
                     f"(B = {b}) or a single one for all"
@@ -381,7 +411,7 @@ class LMCRefiner(nn.Module):
             hw1=per_item["hw1"],
             **feats,
         )
-        flat = logits[bidx, pos]
+        flat = logits[bidx, pos].to(k0.dtype)  # the input's floating dtype, as kornia's modules
         probs = self.probabilities(flat)
         out["inlier_logits"] = flat
         out["inlier_probs"] = probs

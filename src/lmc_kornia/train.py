@@ -221,6 +221,16 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if cfg.get("tune_threshold"):
         threshold, threshold_f1 = tune_threshold(final, datamodule.val_dataloader())
         log.info("inlier threshold tuned on the validation pairs: %.2f (F1 %s)", threshold, threshold_f1)
+    elif val_metrics.get("val/f1_best", 0.0) - val_metrics.get("val/f1", 0.0) > 0.05:
+        log.warning(
+            "the saved threshold %.2f gives validation F1 %.3f, the best threshold %.2f gives %.3f: "
+            "train with tune_threshold=true, or load the refiner with threshold=%.2f",
+            threshold,
+            val_metrics["val/f1"],
+            val_metrics.get("val/threshold_best", float("nan")),
+            val_metrics["val/f1_best"],
+            val_metrics.get("val/threshold_best", float("nan")),
+        )
     refiner = LMCRefiner(threshold=threshold, normalization=normalization, **final.net.conf)
     refiner.net.load_state_dict(final.net.state_dict())
     device = str(next(module.parameters()).device)

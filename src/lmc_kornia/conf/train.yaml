@@ -15,8 +15,9 @@ task_name: train
 seed: 0
 # inlier threshold on sigmoid(logit), the reference's 0.95
 threshold: 0.95
-# pick the saved refiner's threshold by the best mean F1 on the validation pairs
-tune_threshold: false
+# pick the saved refiner's threshold by the best mean F1 on the validation pairs (false: keep
+# `threshold`, with a warning when the validation's best F1 is far above its F1)
+tune_threshold: true
 # warm start from a weight (name or path): tensors of the same name and shape are copied
 init_from: null
 # resume from a Lightning checkpoint (e.g. outputs/.../checkpoints/last.ckpt)

@@ -45,6 +45,8 @@ def resolve_weight(name_or_path: str | os.PathLike) -> Path | str:
             raise FileNotFoundError(f"no checkpoint file at {path}")
         return path
     name = str(name_or_path)
+    if name not in known_weights() and name.replace("_", "-") in known_weights():
+        name = name.replace("_", "-")  # the torch.hub entry's spelling (pose_v2) of pose-v2
     pkg = resources.files("lmc_kornia") / "weights" / f"{name}.pt"
     if pkg.is_file():
         return Path(str(pkg))

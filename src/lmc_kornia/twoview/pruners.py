@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.lmf import laplacian_motion_fitting
+from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.twoview.estimators import PairPose
 from lmc_kornia.twoview.geometry import centred_intrinsics, normalize_matches
@@ -271,6 +272,9 @@ class LMCNetPruner(Pruner):
         if self.refiner.net.conf.get("image_feats_dim"):
             self.name = "lmcnet (LMCNet-F)"
             self.needs = ("xs", "image_feats", "geom_feats")
+        side = self.refiner.net.conf.get("side_info") or []
+        if side:  # the side information the weight reads (records carry ratio and mutual)
+            self.needs = (*self.needs, *(k for k in side if k != "match_scores"))
 
     def inputs(self, rec: Record) -> np.ndarray:
         """The record's matches in the checkpoint's coordinates (N, 4)."""
@@ -304,8 +308,12 @@ class LMCNetPruner(Pruner):
         feats: dict[str, torch.Tensor] = {}
         if self.refiner.net.conf.get("image_feats_dim"):
             feats = {k: torch.from_numpy(rec[k]).float()[None] for k in ("image_feats", "geom_feats")}
+        given = {
+            k: torch.from_numpy(np.asarray(rec[k], dtype=np.float32))[None] for k in SIDE_CHANNELS if k in rec
+        }
+        side = side_tensor(self.refiner.net.conf["side_info"], given, xs)
         with torch.no_grad():
-            logits = self.refiner.net(xs, **feats)
+            logits = self.refiner.net(xs, **feats, side=side)
         return (self.refiner.probabilities(logits) > self.threshold)[0].numpy()
 
 
