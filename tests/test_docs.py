@@ -141,3 +141,24 @@ def test_readme_inference_snippet_runs_on_a_real_pair(data_dir):
     assert n > 100 and ns["kp0"].shape == ns["kp1"].shape
     assert 0 < len(ns["kp0"]) < n  # it kept some and dropped some
     assert not ns["out"]["inlier_probs"].requires_grad
+
+
+def test_no_placeholder_is_left_in_the_docs():
+    # #28: the README's weights table showed a literal @@SIFT_THR@@
+    left = {str(p.relative_to(ROOT)): re.findall(r"@@\w+@@", p.read_text()) for p in DOCS}
+    assert not {k: v for k, v in left.items() if v}
+
+
+def test_the_readmes_torch_bounds_are_pyprojects():
+    import tomllib
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    (torch_spec,) = [d for d in deps if d.startswith("torch")]
+    assert f"`{torch_spec.replace(' ', '')}`" in (ROOT / "README.md").read_text()
+
+
+def test_the_model_config_file_is_the_networks_default_conf():
+    from lmc_kornia import LMCNet
+
+    yaml = OmegaConf.to_container(OmegaConf.load(CONF / "model" / "lmcnet.yaml"))
+    assert yaml == LMCNet.default_conf

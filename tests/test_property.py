@@ -102,3 +102,93 @@ def test_refiner_gives_clear_errors_or_finite_outputs_and_keeps_every_key(seed):
         for key in ("inlier_logits", "inlier_probs"):
             _check_rows(out[key], (b * n,), None)
         assert out["inliers"].dtype == torch.bool and out["inliers"].shape == (b * n,)
+
+
+def _matcher_case(rng: np.random.Generator) -> tuple:
+    n1, n2 = (int(rng.choice([0, 1, 2, 9, 40])) for _ in range(2))
+    d = int(rng.choice([8, 128]))
+    desc1 = torch.from_numpy(rng.normal(size=(n1, d)))
+    desc2 = torch.from_numpy(rng.normal(size=(n2, d if rng.random() < 0.9 else d + 1)))
+    lafs1 = torch.cat(
+        [torch.eye(2).repeat(1, n1, 1, 1), torch.from_numpy(rng.random((1, n1, 2, 1)) * 400)], -1
+    )
+    lafs2 = torch.cat(
+        [torch.eye(2).repeat(1, n2, 1, 1), torch.from_numpy(rng.random((1, n2, 2, 1)) * 400)], -1
+    )
+    kind = rng.choice(
+        ["plain", "nan_desc", "inf_laf", "int_desc", "flat_laf", "wrong_count", "no_size", "zero_size"]
+    )
+    hw: dict = {"hw1": (480, 640), "hw2": (480, 640)}
+    if kind == "nan_desc" and n1:
+        desc1[0, 0] = float("nan")
+    elif kind == "inf_laf" and n2:
+        lafs2[0, 0, 0, 2] = float("inf")
+    elif kind == "int_desc":
+        desc1 = desc1.long()
+    elif kind == "flat_laf":
+        lafs1 = lafs1.reshape(-1)
+    elif kind == "wrong_count":
+        lafs1 = lafs1[:, : max(n1 - 1, 0)]
+    elif kind == "no_size":
+        hw = {}
+    elif kind == "zero_size":
+        hw = {"hw1": (0, 0), "hw2": (480, 640)}
+    return (
+        desc1.float() if desc1.is_floating_point() else desc1,
+        desc2.float(),
+        lafs1.float(),
+        lafs2.float(),
+        hw,
+    )
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_lmc_matcher_gives_clear_errors_or_valid_matches(seed):
+    from lmc_kornia import LMCMatcher
+
+    matcher = LMCMatcher(LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4))
+    rng = np.random.default_rng(200 + seed)
+    for _ in range(20):
+        desc1, desc2, lafs1, lafs2, hw = _matcher_case(rng)
+        try:
+            scores, idxs = matcher(desc1, desc2, lafs1, lafs2, **hw)
+        except ValueError as err:
+            assert str(err)
+            continue
+        assert scores.shape[1] == 1 and idxs.shape[1] == 2 and len(scores) == len(idxs)
+        assert torch.isfinite(scores).all() and ((scores >= 0) & (scores <= 1)).all()
+        if len(idxs):
+            assert int(idxs[:, 0].max()) < len(desc1) and int(idxs[:, 1].max()) < len(desc2)
+
+
+#: a bad setting per command line tool, and what its error must name
+CLI_CASES = [
+    ("train", ["trainer.val_check_interval=0"], "val_check_interval"),
+    ("train", ["ckpt_path=/nonexistent/last.ckpt"], "/nonexistent/last.ckpt"),
+    ("evaluate", ["pruners=[none,bogus]"], "bogus"),
+    ("prepare", ["merge=[]", "output=x.h5"], "at least one input"),
+    (
+        "prepare",
+        ["source=pairs", "pairs_file=/nonexistent/pairs.txt", "output=x.h5"],
+        "/nonexistent/pairs.txt",
+    ),
+    (
+        "hloc_filter",
+        ["features=/nonexistent/f.h5", "matches=m.h5", "pairs=p.txt", "output=o.h5"],
+        "/nonexistent/f.h5",
+    ),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("command", "args", "named"), CLI_CASES)
+def test_command_line_tools_exit_2_with_a_message_naming_the_bad_input(command, args, named, tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", f"lmc_kornia.{command}", *args, f"hydra.run.dir={tmp_path / 'h'}"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert f"lmc_kornia {command}: error:" in res.stderr and named in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "o.h5").exists()

@@ -578,3 +578,20 @@ def test_training_settings_that_fail_late_are_refused_up_front(tmp_path):
     ):
         with pytest.raises(ValueError, match=msg):
             run(train_cfg([*TINY, bad], tmp_path / "new"))
+
+
+def test_the_two_image_numberings_cannot_be_mixed_up():
+    # #27 item 4: LMCMatcher (kornia's slot) counts images from 1, the refiner's dict from 0
+    from lmc_kornia import LMCMatcher
+
+    r = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4)
+    kp = torch.rand(30, 2) * 100
+    with pytest.raises(ValueError, match=r"got \['K2'\], the spelling of kornia's matcher slot"):
+        r({"keypoints0": kp, "keypoints1": kp, "K1": torch.eye(3), "K2": torch.eye(3)})
+    m = LMCMatcher(r)
+    d = torch.rand(30, 128)
+    lafs = torch.cat([torch.eye(2).repeat(1, 30, 1, 1), torch.rand(1, 30, 2, 1) * 400], -1)
+    with pytest.raises(TypeError):
+        m(d, d, lafs, lafs, (480, 640), (480, 640))  # sizes are keyword-only: hw1=, hw2=
+    with pytest.raises(ValueError, match="from_lightglue"):
+        r({"keypoints0": kp[None], "keypoints1": kp[None], "hw0": (480, 640), "hw1": (480, 640)})

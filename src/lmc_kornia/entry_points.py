@@ -8,10 +8,12 @@ instead of a bare ``ModuleNotFoundError``.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
+import logging
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 #: what each command imports, and the extra that installs it
 NEEDS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -51,3 +53,16 @@ train = _run("train")
 evaluate = _run("evaluate")
 prepare = _run("prepare")
 hloc_filter = _run("hloc_filter")
+
+
+@contextlib.contextmanager
+def user_errors(command: str) -> Iterator[None]:
+    """Exit with status 2 and ``lmc_kornia <command>: error: <message>`` on stderr, without a
+    traceback, for the errors that mean a bad input or setting (``ValueError``,
+    ``FileNotFoundError``); anything else is a bug and keeps its traceback."""
+    try:
+        yield
+    except (ValueError, FileNotFoundError) as err:
+        logging.getLogger(f"lmc_kornia.{command}").debug("user error", exc_info=True)
+        print(f"lmc_kornia {command}: error: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -56,6 +56,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.data.build import parse_shard
+from lmc_kornia.entry_points import user_errors
 from lmc_kornia.evaluation.records import dataset_records, pairs_file_records
 from lmc_kornia.evaluation.report import (
     finite_json,
@@ -302,7 +303,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-eval``)."""
     tune_malloc()
-    evaluate(cfg)
+    with user_errors("evaluate"):
+        evaluate(cfg)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
+from lmc_kornia.entry_points import user_errors
 from lmc_kornia.hloc import filter_matches, read_cameras
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import tune_malloc
@@ -46,7 +47,8 @@ def run(cfg: DictConfig) -> dict[str, int]:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-hloc-filter``)."""
     tune_malloc()
-    print(json.dumps(run(cfg)))
+    with user_errors("hloc_filter"):
+        print(json.dumps(run(cfg)))
 
 
 if __name__ == "__main__":

@@ -27,13 +27,17 @@ import torch
 from kornia.feature import DescriptorMatcher, get_laf_center, get_laf_orientation, get_laf_scale
 from torch import Tensor, nn
 
+from lmc_kornia.checks import CHECKS
 from lmc_kornia.model.features import SIFT_STATS, features_for_matches
 from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
 
 
-def _pseudo_k(hw: Any, focal_ratio: float, device: torch.device) -> Tensor:
-    h, w = (float(v) for v in torch.as_tensor(hw).reshape(-1)[:2])
+def _pseudo_k(hw: Any, focal_ratio: float, device: torch.device, name: str = "hw") -> Tensor:
+    size = torch.as_tensor(hw, dtype=torch.float64).reshape(-1)
+    if size.numel() != 2 or not bool(torch.isfinite(size).all()) or not bool((size > 0).all()):
+        raise ValueError(f"{name} must be an image size (H, W) > 0, got {tuple(size.tolist())}")
+    h, w = (float(v) for v in size)
     f = focal_ratio * max(h, w)
     return torch.tensor(
         [[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]], dtype=torch.float64, device=device
@@ -90,6 +94,7 @@ class LMCMatcher(nn.Module):
         desc2: Tensor,
         lafs1: Tensor,
         lafs2: Tensor,
+        *,
         hw1: Any = None,
         hw2: Any = None,
         K1: Tensor | None = None,
@@ -102,15 +107,32 @@ class LMCMatcher(nn.Module):
         Args:
             desc1, desc2: descriptors :math:`(B1, D)`, :math:`(B2, D)`.
             lafs1, lafs2: LAFs :math:`(1, B1, 2, 3)`, :math:`(1, B2, 2, 3)` in pixels.
-            hw1, hw2: image sizes ``(H, W)`` (kornia's order).
-            K1, K2: :math:`(3, 3)` intrinsics (relative-pose weights).
+            hw1, hw2: image sizes ``(H, W)`` (kornia's order), keyword-only.
+            K1, K2: :math:`(3, 3)` intrinsics (relative-pose weights), keyword-only.
+
+        Naming: kornia's matcher slot counts images from 1 (``desc1``, ``hw1`` is the first
+        image); :class:`~lmc_kornia.LMCRefiner`'s dict counts from 0 (``K0``, ``hw0`` is the first
+        image), as kornia's matchers' outputs (``keypoints0``). ``K1`` is the first image here and
+        the second there: the refiner refuses a dict holding this slot's ``K2``/``hw2``.
             responses1, responses2: :math:`(B1,)`, :math:`(B2,)` detector responses (LMCNet-F).
 
         Returns:
             ``scores`` :math:`(M, 1)` inlier probabilities of the kept matches and ``idxs``
             :math:`(M, 2)` their indices into ``desc1``/``desc2`` (kornia's convention).
         """
+        for name, desc in (("desc1", desc1), ("desc2", desc2)):
+            if not isinstance(desc, Tensor) or desc.dim() != 2 or not desc.is_floating_point():
+                shape = tuple(desc.shape) if isinstance(desc, Tensor) else type(desc).__name__
+                raise ValueError(f"{name} must be a floating-point (N, D) tensor, got {shape}")
+            if CHECKS and not bool(torch.isfinite(desc).all()):
+                raise ValueError(f"{name} holds NaN or Inf values")
+        if desc1.shape[1] != desc2.shape[1]:
+            raise ValueError(f"desc1 and desc2 differ in dimension: {desc1.shape[1]} vs {desc2.shape[1]}")
         for name, laf, desc in (("lafs1", lafs1, desc1), ("lafs2", lafs2, desc2)):
+            if not isinstance(laf, Tensor):
+                raise ValueError(f"{name} must be a (1, N, 2, 3) tensor, got {type(laf).__name__}")
+            if CHECKS and not bool(torch.isfinite(laf).all()):
+                raise ValueError(f"{name} holds NaN or Inf values")
             if (
                 laf.dim() != 4
                 or laf.shape[0] != 1
@@ -138,7 +160,8 @@ class LMCMatcher(nn.Module):
                     raise ValueError(
                         "a relative-pose weight needs K1/K2, or hw1/hw2 (H, W) for a plausible K"
                     )
-                K1, K2 = _pseudo_k(hw1, self.pseudo_focal, dev), _pseudo_k(hw2, self.pseudo_focal, dev)
+                K1 = _pseudo_k(hw1, self.pseudo_focal, dev, "hw1")
+                K2 = _pseudo_k(hw2, self.pseudo_focal, dev, "hw2")
             data.update(K0=K1, K1=K2)
         else:
             if hw1 is None or hw2 is None:

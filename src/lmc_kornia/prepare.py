@@ -40,6 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.data.build import Terminated, build_cache, parse_shard
 from lmc_kornia.data.cache import merge_caches
+from lmc_kornia.entry_points import user_errors
 from lmc_kornia.runtime import tune_malloc
 from lmc_kornia.twoview.features import DETECTORS
 
@@ -74,7 +75,8 @@ def main(cfg: DictConfig) -> None:
     """Hydra entry point; exits with status 143 (128 + SIGTERM) when terminated, the cache intact."""
     tune_malloc()
     try:
-        prepare(cfg)
+        with user_errors("prepare"):
+            prepare(cfg)
     except Terminated:
         if cfg.merge is not None:
             log.warning("terminated: %s is as it was before the merge; run the merge again", cfg.output)

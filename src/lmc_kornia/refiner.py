@@ -330,6 +330,12 @@ class LMCRefiner(nn.Module):
         for key in ("keypoints0", "keypoints1"):
             if key not in data:
                 raise ValueError(f"LMCRefiner input needs {key!r} (NC, 2); got keys {sorted(data)}")
+        slot = sorted(k for k in ("K2", "hw2", "responses2") if k in data)
+        if slot:
+            raise ValueError(
+                f"LMCRefiner's dict names the images 0 and 1 (K0/K1, hw0/hw1, as keypoints0/1); got {slot}, "
+                "the spelling of kornia's matcher slot (LMCMatcher: K1/K2, hw1/hw2, K1 the first image)"
+            )
         k0, k1 = data["keypoints0"], data["keypoints1"]
         for key, k in (("keypoints0", k0), ("keypoints1", k1)):
             if not isinstance(k, Tensor) or k.dim() != 2 or k.shape[-1] != 2:

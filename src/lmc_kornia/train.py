@@ -40,6 +40,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
+from lmc_kornia.entry_points import user_errors
 from lmc_kornia.files import write_text_atomic
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import tune_malloc
@@ -271,7 +272,8 @@ def main(cfg: DictConfig) -> None:
     """
     tune_malloc()
     try:
-        run(cfg)
+        with user_errors("train"):
+            run(cfg)
     except SIGTERMException:
         last = Path(HydraConfig.get().runtime.output_dir) / "checkpoints" / "last.ckpt"
         log.warning("terminated: the state reached is in %s; resume with ckpt_path=%s", last, last)
