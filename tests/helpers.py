@@ -129,6 +129,8 @@ def tiny_cache(path, source, n_pairs=3):
                 "labels": p["labels"],
                 "image_feats": np.zeros((n, 134)),
                 "geom_feats": np.zeros((n, 2)),
+                "ratio": np.random.default_rng(i).uniform(0.5, 1.0, n),
+                "mutual": (np.random.default_rng(i + 1).random(n) > 0.5).astype(np.float64),
                 "hw0": p["hw"],
                 "hw1": p["hw"],
             }

@@ -23,7 +23,7 @@ from tests.helpers import CONF, ROOT, TINY, TINY_FILES, quiet_trainer, tiny_cach
 
 EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 # the shipped weights' recipes: they train on prepared caches
-WEIGHT_EXPERIMENTS = {"pose_v1", "pose_sift_v1", "dynamic_v1", "pose_v2", "pose_sift_v2"}
+WEIGHT_EXPERIMENTS = {"pose_v1", "pose_sift_v1", "dynamic_v1", "pose_v2", "pose_sift_v2", "pose_v3"}
 
 
 def test_every_experiment_is_there():
@@ -55,7 +55,7 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
     if experiment in WEIGHT_EXPERIMENTS:
         cache = tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
         data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
-        if experiment not in ("pose_sift_v1", "pose_v2", "pose_sift_v2"):
+        if experiment not in ("pose_sift_v1", "pose_v2", "pose_sift_v2", "pose_v3"):
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES
     else:
@@ -105,7 +105,9 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
     assert summary["model"] == saved["model"]
     ref = LMCRefiner.from_pretrained(tmp_path / "lmc_refiner.pt")
     assert ref.normalization == "intrinsics" and ref.net.conf["channels"] == 16
-    assert ref.threshold == 0.95 == saved["threshold"]
+    # #27: the threshold is tuned on the validation pairs by default (0.95 kept ~12 % of the recall)
+    best = max(saved["threshold_val_f1"], key=saved["threshold_val_f1"].get)
+    assert ref.threshold == saved["threshold"] == float(best)
     assert (tmp_path / "csv").is_dir() and (tmp_path / "tensorboard").is_dir()
 
 

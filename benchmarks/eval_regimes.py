@@ -1,0 +1,120 @@
+"""Pose AUC of the pose weights in every input regime, beside AdaLAM, the ratio test and RANSAC alone.
+
+The weights are fed each regime's matches as a user would give them: OpenCV SIFT 2000 with plain
+nearest-neighbour putatives (``raw``), their Lowe-ratio survivors (``ratio``, 0.8) or their mutual
+nearest neighbours (``mutual``). Every pruner runs on the same matches, OpenCV RANSAC (SUN3D
+preset) estimates the pose from what it keeps; ``ransac_only`` is RANSAC on all of them.
+
+Sets: ``nerf_fox_a`` and ``kitti_odometry_00_first5`` (``pairs_file=``, the regime by
+``matching.matcher``), and the held-back validation scenes of the v3 recipe (``--val``: caches of
+``python -m lmc_kornia.prepare source=scenes``, the regime by ``data.mix``; ``--val-internet``: its
+internet-photo scene alone). Writes ``<out>/regimes_eval.json`` and ``.md`` (AUC@10, and the
+spread max - min over the three regimes per pruner) and prints the table.
+
+Usage::
+
+    python benchmarks/eval_regimes.py --data ../shared/data --weights pose-v2 pose-v3 \
+        --val outputs/prepared/v3_val.h5 --val-internet outputs/prepared/v3_val_internet.h5 --out docs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from eval_weights import _run
+
+REGIMES = {"raw": "nn", "ratio": "snn", "mutual": "mnn"}
+#: data.mix of a prepared cache that gives one regime (InlierMix weights; ratio test at 0.8)
+MIX = {
+    "raw": "{raw:1,ratio:0,mutual:0,mutual_ratio:0,clean:0}",
+    "ratio": "{raw:0,ratio:1,mutual:0,mutual_ratio:0,clean:0,ratio_range:[0.8,0.8]}",
+    "mutual": "{raw:0,ratio:0,mutual:1,mutual_ratio:0,clean:0}",
+}
+KEYS = ("auc@5", "auc@10", "auc@20", "f1")
+
+
+def _metrics(r: dict[str, Any]) -> dict[str, float]:
+    return {k: float(r[k]) for k in KEYS if k in r and r[k] is not None}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--weights", nargs="+", default=["pose-v2"])
+    ap.add_argument("--val", default=None)
+    ap.add_argument("--val-internet", default=None)
+    ap.add_argument("--out", default="docs")
+    ap.add_argument("--runs", default="outputs/eval_regimes")
+    ap.add_argument("--max-pairs", type=int, default=None)
+    ap.add_argument("--reuse", action="store_true")
+    args = ap.parse_args()
+    data, runs = Path(args.data), Path(args.runs)
+    limit = [f"max_pairs={args.max_pairs}"] if args.max_pairs else []
+    common = ["plots=false", "visualize=0", *limit]
+    sets: dict[str, list[str]] = {}
+    for name, folder in (("nerf_fox_a", "nerf_fox_a"), ("kitti_00", "kitti_odometry_00_first5")):
+        sets[name] = [
+            f"pairs_file={data / folder / 'pairs_with_gt.txt'}",
+            f"image_dir={data / folder}",
+            f"cache_dir={runs / 'cache'}",
+        ]
+    for name, path in (("val_scenes", args.val), ("val_internet", args.val_internet)):
+        if path:
+            sets[name] = ["data=scenes", f"data.test={path}", "data.num_workers=0"]
+    table: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for name, inp in sets.items():
+        cached = inp[0].startswith("data=")
+        table[name] = {}
+        for regime, matcher in REGIMES.items():
+            sel = [f"++data.mix={MIX[regime]}"] if cached else [f"matching.matcher={matcher}"]
+            base = ["none", "ransac_only", "adalam"] + (["ratio"] if regime == "raw" else [])
+            if cached:
+                base.remove("adalam")  # caches keep no keypoint orientations or scales
+            tag = f"{name}_{regime}"
+            res = {
+                p: _metrics(r)
+                for p, r in _run(
+                    tag, [*inp, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"], runs, args.reuse
+                ).items()
+            }
+            for w in args.weights:
+                r = _run(
+                    f"{tag}_{Path(w).stem}",
+                    [*inp, *sel, *common, "pruners=[lmcnet]", f"checkpoint={w}", f"name={tag}"],
+                    runs,
+                    args.reuse,
+                )
+                res[f"lmcnet {Path(w).stem}"] = _metrics(r["lmcnet"])
+            table[name][regime] = res
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "regimes_eval.json").write_text(json.dumps(table, indent=2) + "\n")
+    lines = []
+    for name, regimes in table.items():
+        pruners = sorted({p for r in regimes.values() for p in r}, key=lambda p: (p.startswith("lmcnet"), p))
+        lines += [
+            f"### {name}",
+            "",
+            "| pruner | " + " | ".join(regimes) + " | spread |",
+            "|---|" + "---|" * (len(regimes) + 1),
+        ]
+        for p in pruners:
+            vals = [regimes[r].get(p, {}).get("auc@10") for r in regimes]
+            got = [v for v in vals if v is not None]
+            spread = f"{100 * (max(got) - min(got)):.1f}" if len(got) == len(vals) else "n/a"
+            cells = [f"{100 * v:.1f}" if v is not None else "n/a" for v in vals]
+            lines.append(f"| {p} | " + " | ".join(cells) + f" | {spread} |")
+        lines.append("")
+    text = "\n".join(lines)
+    (out / "regimes_eval.md").write_text(
+        "# Pose AUC@10 (x100) by input regime\n\nMade by `python benchmarks/eval_regimes.py` "
+        "(its docstring: sets, regimes, estimator).\n\n" + text
+    )
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
