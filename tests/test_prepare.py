@@ -122,6 +122,7 @@ def _assert_same_cache(a_path, b_path):
     assert not differ, differ  # which arrays, their shapes and largest difference
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_killed_and_restarted_run_gives_the_same_file(data_dir, tmp_path):
     # SIGKILL between pairs, deterministically after the second (an outside kill timed by the file's
@@ -159,6 +160,7 @@ class _TermMidway(dict):
             yield kv
 
 
+@pytest.mark.slow
 def test_sigterm_during_a_write_leaves_a_readable_cache_without_the_pair(tmp_path):
     path = tmp_path / "c.h5"
     before = signal.getsignal(signal.SIGTERM)

@@ -301,6 +301,7 @@ def test_bare_evaluate_runs_and_empty_pairs_are_counted_apart(tmp_path):
     assert row["empty_pairs"] == 1 and row["f1"] == 0.0  # the empty pair is not scored as 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_evaluate_killed_mid_run_keeps_its_stage_cache_and_the_rerun_equals_a_fresh_run(data_dir, tmp_path):
     """data/README.md: evaluate under SIGKILL keeps every complete feature/match entry; a group an

@@ -56,3 +56,25 @@ def test_tune_malloc_leaves_the_users_settings_and_checks_its_arguments(monkeypa
         tune_malloc(trim_threshold_mib=0)
     with pytest.raises(ValueError, match=r"mmap_threshold_mib must be in \[1, 32\]"):
         tune_malloc(mmap_threshold_mib=64)
+
+
+def test_torch_threads_follow_the_cpus_this_process_may_use(monkeypatch):
+    # #27 item 7: torch sized its pool by the machine's cores, not by the CPUs granted
+    import os
+
+    import torch
+
+    from lmc_kornia import runtime
+
+    before = torch.get_num_threads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    try:
+        assert runtime.available_cpus() == 1
+        torch.set_num_threads(2)
+        assert runtime.match_threads_to_cpus() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")  # the user's choice is kept
+        torch.set_num_threads(2)
+        assert runtime.match_threads_to_cpus() == 2
+    finally:
+        torch.set_num_threads(before)

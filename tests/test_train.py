@@ -192,6 +192,7 @@ class _Record(L.Callback):
         self.losses.append(float(outputs["loss"]))
 
 
+@pytest.mark.slow
 def test_a_few_hundred_steps_lower_loss_and_raise_f1():
     L.seed_everything(0)
     dm = SyntheticDataModule(batch_size=4, val_size=8, n_range=(150, 300), outlier_ratio=(0.5, 0.8))
@@ -231,6 +232,7 @@ def _record(path):
     return ["+callbacks.record._target_=tests.helpers.RecordBatches", f"+callbacks.record.path={path}"]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_from_its_last_step_with_the_same_best_score_and_batches(tmp_path):
     from tests.helpers import read_batches
 
@@ -335,6 +337,7 @@ SIGTERM_AT_5 = [
 ]
 
 
+@pytest.mark.slow
 def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(tmp_path):
     rc, out = _train_subprocess(tmp_path / "run", SIGTERM_AT_5, tmp_path)
     assert rc == 128 + signal.SIGTERM, out
@@ -354,6 +357,7 @@ def test_sigterm_saves_a_resumable_checkpoint_and_exits_143(tmp_path):
     assert rec.start_step == 6 and trainer.global_step == 8
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_whole_process_group_with_workers_still_exits_143(tmp_path):
     # a scheduler's pre-emption signals every process of the job, the DataLoader workers too:
     # they leave it to the main process, which finishes the batch, saves and exits with 143

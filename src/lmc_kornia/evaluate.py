@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,7 @@ from lmc_kornia.evaluation.report import (
 from lmc_kornia.evaluation.robustness import robustness
 from lmc_kornia.evaluation.stage_cache import StageCache
 from lmc_kornia.files import write_text_atomic
-from lmc_kornia.runtime import tune_malloc
+from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 from lmc_kornia.twoview.drawing import draw_matches
 from lmc_kornia.twoview.estimators import PairPose, make_estimator
 from lmc_kornia.twoview.pruners import (
@@ -277,7 +278,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     drawn = []
     for i, rec in enumerate(records[: cfg.visualize]):
         for name in pruners:
-            p = out / "matches" / f"{i:03d}_{rec['name']}_{name}.png"
+            safe = re.sub(r"[^A-Za-z0-9._-]+", "_", f"{i:03d}_{rec['name']}_{name}")
+            p = out / "matches" / f"{safe}.png"
             if draw_matches(rec, res[name]["kept_masks"][i], p):
                 drawn.append(str(p))
     extra: dict[str, Any] = {}
@@ -303,6 +305,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-eval``)."""
     tune_malloc()
+    match_threads_to_cpus()
     with user_errors("evaluate"):
         evaluate(cfg)
 

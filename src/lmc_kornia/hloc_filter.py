@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 from lmc_kornia.entry_points import user_errors
 from lmc_kornia.hloc import filter_matches, read_cameras
 from lmc_kornia.refiner import LMCRefiner
-from lmc_kornia.runtime import tune_malloc
+from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,7 @@ def run(cfg: DictConfig) -> dict[str, int]:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point (console script ``lmc-hloc-filter``)."""
     tune_malloc()
+    match_threads_to_cpus()
     with user_errors("hloc_filter"):
         print(json.dumps(run(cfg)))
 

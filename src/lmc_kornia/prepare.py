@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 from lmc_kornia.data.build import Terminated, build_cache, parse_shard
 from lmc_kornia.data.cache import merge_caches
 from lmc_kornia.entry_points import user_errors
-from lmc_kornia.runtime import tune_malloc
+from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 from lmc_kornia.twoview.features import DETECTORS
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,7 @@ def prepare(cfg: DictConfig) -> dict[str, int]:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point; exits with status 143 (128 + SIGTERM) when terminated, the cache intact."""
     tune_malloc()
+    match_threads_to_cpus()
     try:
         with user_errors("prepare"):
             prepare(cfg)

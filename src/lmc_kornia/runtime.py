@@ -79,3 +79,38 @@ def tune_malloc(trim_threshold_mib: int = 128, mmap_threshold_mib: int = 32) -> 
     mallopt.restype = ctypes.c_int
     ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold_mib << 20) == 1
     return mallopt(_M_TRIM_THRESHOLD, trim_threshold_mib << 20) == 1 and ok
+
+
+def available_cpus() -> int:
+    """The CPUs this process may use: its affinity mask, capped by a cgroup v2 CPU quota
+    (``cpu.max``, what containers and schedulers set), at least 1."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        n = os.cpu_count() or 1
+    try:
+        with open("/sys/fs/cgroup/cpu.max") as f:
+            quota, period = f.read().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, int(int(quota) // int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, n)
+
+
+def match_threads_to_cpus() -> int:
+    """Lower torch's intra-op thread count to :func:`available_cpus` where it is higher.
+
+    torch sizes its OpenMP pool by the machine's cores, not by the CPUs a container or a job
+    scheduler grants: more threads than CPUs make every parallel region wait for descheduled
+    threads (a 2000-match forward pass measured 0.6-3.7 s with 2 threads on an oversubscribed
+    2-core VM, 0.20 s with 1). Only lowered, and left alone where ``OMP_NUM_THREADS`` is set
+    (the user's choice). The commands call it at start. Returns the thread count in use.
+    """
+    import torch
+
+    n = available_cpus()
+    if torch.get_num_threads() > n and "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(n)
+        log.debug("torch threads set to %d (the CPUs available to this process)", n)
+    return torch.get_num_threads()

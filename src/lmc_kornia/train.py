@@ -43,7 +43,7 @@ from omegaconf import DictConfig, OmegaConf
 from lmc_kornia.entry_points import user_errors
 from lmc_kornia.files import write_text_atomic
 from lmc_kornia.refiner import LMCRefiner
-from lmc_kornia.runtime import tune_malloc
+from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 from lmc_kornia.training.module import LMCLightningModule
 from lmc_kornia.training.thresholds import tune_threshold
 from lmc_kornia.training.warm_start import init_from
@@ -271,6 +271,7 @@ def main(cfg: DictConfig) -> None:
     SIGTERM), so that a scheduler sees the run as interrupted. Ctrl-C writes it too (status 1).
     """
     tune_malloc()
+    match_threads_to_cpus()
     try:
         with user_errors("train"):
             run(cfg)

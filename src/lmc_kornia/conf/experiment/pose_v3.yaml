@@ -24,15 +24,17 @@ loss:
   geom_loss_weight: 0.5
   geom_loss_start: 0
 # from pose-v2 (its geometry embedding widened by the side channels, which start at zero: step 0
-# is pose-v2); a lower start than v2's 1e-3, halved every 1000 steps from step 2000
+# is pose-v2); a lower start than v2's 1e-3, halved every 500 steps from step 1500. (The run
+# began with 6000 steps, halving every 1000 from 2000; at step 1141 it was cut to this schedule
+# to fit the session, the steps before unchanged: the recipe committed is the one that ran.)
 optim:
   optimizer:
     lr: 3.0e-4
-  decay_start: 2000
-  decay_every: 1000
+  decay_start: 1500
+  decay_every: 500
   decay_factor: 0.5
 trainer:
-  max_steps: 6000
+  max_steps: 4000
   val_check_interval: 500
 callbacks:
   model_checkpoint:

@@ -1,6 +1,10 @@
 # python -m lmc_kornia.hloc_filter: LMCNet on hloc's matches (see lmc_kornia.hloc). A config folder of
 # its own: its keys (features=, matches=, ...) are file paths, not the config groups of the other commands
 
+defaults:
+  - override hydra/job_logging: stdout   # no log file: the command writes only its output
+  - _self_
+
 task_name: hloc_filter
 features: null            # hloc's features.h5
 matches: null             # hloc's matches.h5
@@ -13,7 +17,8 @@ pseudo_focal: 1.0         # K^{-1} weights without cameras: focal this x the lon
 
 hydra:
   run:
-    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                # no run folder: nothing but `output` is written
+  output_subdir: null
   job:
     chdir: false
   help:
