@@ -426,3 +426,45 @@ def test_refiner_after_kornias_disk_and_lightglue_with_the_real_local_weights(da
     assert kept.sum() > 0
     assert float(good[kept].float().mean()) >= float(good.float().mean())  # no less precise than LightGlue
     assert float(kept[good].float().mean()) > 0.7  # and keeps most of the consistent matches
+
+
+@pytest.mark.realdata
+def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(data_dir, tmp_path):
+    # #27 item 6: every input of the exported graph from the refiner's dict; the .onnx file alone
+    # (or with its .onnx.data, where the exporter writes one) is what a deployment runs
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from lmc_kornia.model.export import export_onnx, extra_inputs
+    from lmc_kornia.twoview.matching import detect_and_match
+
+    e, im0, im1 = _fox_pair(data_dir)
+    put = detect_and_match(im0, im1, {"num_features": 800})
+    px = torch.from_numpy(put["pixels"]).float()
+    data = {
+        "keypoints0": px[:, :2],
+        "keypoints1": px[:, 2:],
+        "K0": torch.from_numpy(e.K0)[None],
+        "K1": torch.from_numpy(e.K1)[None],
+        "ratio": torch.from_numpy(put["ratio"]).float(),
+        "mutual": torch.from_numpy(put["mutual"]).float(),
+    }
+    torch.manual_seed(0)
+    refiner = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.5).eval()  # a side-information net
+    with torch.no_grad():
+        refiner.net.geom_embed.weight[:, 6:] = torch.randn_like(refiner.net.geom_embed.weight[:, 6:])
+    inputs = refiner.export_inputs(data)
+    assert len(inputs) == 4 + len(extra_inputs(refiner.net))
+    path = export_onnx(refiner.net, tmp_path / "lmcnet.onnx", inputs)
+    travel = sorted(p.name for p in tmp_path.iterdir())  # what must be shipped together
+    assert travel[0] == "lmcnet.onnx" and all(n.startswith("lmcnet.onnx") for n in travel)
+    sess = ort.InferenceSession(str(path))
+    names = [i.name for i in sess.get_inputs()]
+    logits = sess.run(None, {n: t.numpy() for n, t in zip(names, inputs, strict=True)})[0][0]
+    eager = refiner(data)["inlier_logits"]
+    np.testing.assert_allclose(logits, eager.numpy(), rtol=1e-3, atol=1e-3 * float(eager.abs().max()))
+    cut = float(eager.median())  # a random net saturates the probabilities: keep about half by logit
+    kept, kept_onnx = eager > cut, torch.from_numpy(logits) > cut
+    assert 0 < int(kept.sum()) < len(kept)
+    assert (kept_onnx != kept).float().mean() < 0.005  # the same set (a borderline match may flip)
+    with pytest.raises(ValueError, match="one pair"):
+        refiner.export_inputs({**data, "batch_indexes": torch.ones(len(px), dtype=torch.long)})

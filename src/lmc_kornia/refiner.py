@@ -307,6 +307,46 @@ class LMCRefiner(nn.Module):
         with torch.no_grad():
             return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
 
+    def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
+        """Every input of the exported network (:mod:`lmc_kornia.model.export`) for one pair.
+
+        Args:
+            data: the dict :meth:`forward` takes, for one pair (no ``batch_indexes`` beyond 0):
+                ``keypoints0/1`` :math:`(N, 2)`, ``K0/K1`` or ``hw0/hw1``, and the weight's
+                LMCNet-F features and side information.
+
+        Returns:
+            ``(xs, knn_idx, eigvals, eigvecs, *extra)`` with batch 1, in the order of
+            :func:`~lmc_kornia.model.export.extra_inputs`: what the exported program (ONNX,
+            ``torch.export``) takes. The coordinate normalisation, the kNN query and the
+            eigen-solve run here, in Python; only the network runs in the exported graph.
+
+        Raises:
+            ValueError: more than one pair, at most ``knn`` matches, or a bad input (as :meth:`forward`).
+        """
+        from lmc_kornia.model.export import extra_inputs, graph_inputs
+
+        bidx = data.get("batch_indexes")
+        if isinstance(bidx, Tensor) and bidx.numel() and bool((bidx != 0).any()):
+            raise ValueError("export_inputs takes one pair: batch_indexes must be all 0")
+        k0, k1 = data.get("keypoints0"), data.get("keypoints1")
+        if not isinstance(k0, Tensor) or not isinstance(k1, Tensor) or k0.dim() != 2 or k0.shape != k1.shape:
+            raise ValueError("export_inputs needs keypoints0 and keypoints1 of one shape (N, 2)")
+        m = torch.ones(1, k0.shape[0], dtype=torch.bool, device=k0.device)
+        xs = self.normalize(
+            k0[None], k1[None], data.get("K0"), data.get("K1"), data.get("hw0"), data.get("hw1")
+        )
+        xs = xs.to(self.net.predictor.weight.dtype)
+        given = {k: data[k][None] if isinstance(data.get(k), Tensor) else None for k in SIDE_CHANNELS}
+        extra = {"side": side_tensor(self.net.conf["side_info"], given, xs, m)}
+        for key in ("image_feats", "geom_feats"):
+            if isinstance(data.get(key), Tensor):
+                extra[key] = data[key][None].to(xs.dtype)
+        missing = [k for k in extra_inputs(self.net) if extra.get(k) is None]
+        if missing:
+            raise ValueError(f"this weight's exported network also takes {missing}; give them in the dict")
+        return (xs, *graph_inputs(self.net, xs), *(extra[k] for k in extra_inputs(self.net)))
+
     def probabilities(self, logits: Tensor) -> Tensor:
         """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
         return torch.sigmoid(logits.clamp(-10.0, 10.0))

@@ -38,9 +38,18 @@ class GraphInputNet(nn.Module):
         self.net = net.eval()
 
     def forward(
-        self, xs: Tensor, knn_idx: Tensor, eigvals: Tensor, eigvecs: Tensor, *extra: Tensor
+        self,
+        xs: Tensor,
+        knn_idx: Tensor,
+        eigvals: Tensor,
+        eigvecs: Tensor,
+        extra0: Tensor | None = None,
+        extra1: Tensor | None = None,
+        extra2: Tensor | None = None,
     ) -> Tensor:
-        # extra: the inputs of extra_inputs(net), in that order
+        # extra0, 1, 2: the inputs of extra_inputs(net), in that order (named positions, not
+        # *args: torch.export takes a varargs tuple as one input)
+        extra = [t for t in (extra0, extra1, extra2) if t is not None]
         given = dict(zip(extra_inputs(self.net), extra, strict=True))
         return self.net.forward_graph(xs, knn_idx, eigvals, eigvecs, **given)
 
