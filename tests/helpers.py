@@ -233,3 +233,14 @@ def sigkill_driver(cli: str, patched: str, n: int, counted: str = "") -> str:
     a crash, an OOM kill or a pulled plug between two entries, deterministically (an outside
     kill timed by a file's growth can land inside an HDF5 write, which is not survivable)."""
     return _SIGKILL_DRIVER.format(cli=cli, patched=patched, n=int(n), counted=counted)
+
+
+class FailAt(L.Callback):
+    """Raises ``RuntimeError`` inside the training step of ``step`` (after its batch was drawn)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_before_backward(self, trainer, pl_module, loss) -> None:
+        if trainer.global_step == self.step:
+            raise RuntimeError(f"a failure inside step {self.step}")

@@ -326,6 +326,20 @@ def test_resuming_a_copied_last_ckpt_whose_run_is_gone_keeps_its_own_best(tmp_pa
     assert (tmp_path / "resumed" / "lmc_refiner.pt").is_file()
 
 
+def test_an_error_inside_a_step_keeps_the_resume_point_of_the_last_boundary(tmp_path):
+    # R15: the state was saved mid-batch, after the failing batch was drawn: one batch ahead
+    cfg = [
+        *TINY,
+        *EVERY_VALIDATION,
+        "+callbacks.fail._target_=tests.helpers.FailAt",
+        "+callbacks.fail.step=6",
+    ]
+    with pytest.raises(RuntimeError, match="inside step 6"):
+        run(train_cfg(cfg, tmp_path / "run"))
+    step, _ = _best_state(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    assert step == 4  # the write after the validation at step 4, not a state inside step 6
+
+
 #: a long run that SIGTERMs itself at the start of step 5 (no periodic checkpoint)
 SIGTERM_AT_5 = [
     "trainer.max_steps=100000",

@@ -268,7 +268,7 @@ def main(cfg: DictConfig) -> None:
 
     SIGTERM (``kill``, ``timeout``, a scheduler's preemption) stops training after the current
     batch with ``checkpoints/last.ckpt`` written; the process exits with status 143 (128 +
-    SIGTERM), so that a scheduler sees the run as interrupted. Ctrl-C writes it too (status 1).
+    SIGTERM), so that a scheduler sees the run as interrupted. Ctrl-C keeps the last one written (status 1).
     """
     tune_malloc()
     match_threads_to_cpus()

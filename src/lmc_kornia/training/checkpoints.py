@@ -1,13 +1,15 @@
 """Checkpoints a training run can always resume from, and a best checkpoint that survives resumes.
 
 - :class:`LastCheckpoint` writes ``last.ckpt``, the latest state, after every validation, every
-  ``every_n_train_steps`` steps, at the end of training and when training is interrupted
-  (SIGTERM, Ctrl-C). Lightning's own ``save_last`` writes it only when a top-k checkpoint is
-  saved, i.e. when the monitored score improves, so a run killed later restarted from an older
-  step. A step that a validation follows is saved after that validation, never before it:
-  Lightning resumes a state saved at a batch's end past the validation due there, which would
-  then never run. The file is written beside, fsynced and renamed into place: a kill during the
-  write leaves the previous ``last.ckpt`` intact.
+  ``every_n_train_steps`` steps, at the end of training and on SIGTERM (after the current
+  batch). Lightning's own ``save_last`` writes it only when a top-k checkpoint is saved, i.e.
+  when the monitored score improves, so a run killed later restarted from an older step. Other
+  exceptions (an error inside a step, Ctrl-C) keep the last ``last.ckpt``: they can come
+  mid-batch, and a state saved then would resume one batch ahead. A step that a validation
+  follows is saved after that validation, never before it: Lightning resumes a state saved at a
+  batch's end past the validation due there, which would then never run. The file is written
+  beside, fsynced and renamed into place: a kill during the write leaves the previous
+  ``last.ckpt`` intact.
 - :class:`BestCheckpoint` is Lightning's ``ModelCheckpoint`` that keeps the best score and path
   when a run is resumed into another directory (Lightning's forgets them there, so the first
   validation after the resume became "best" whatever its score), and forgets them, with a
@@ -23,6 +25,7 @@ from typing import Any
 
 import lightning as L
 from lightning.pytorch.callbacks import Checkpoint, ModelCheckpoint
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from lmc_kornia.files import replace_durably
 
@@ -89,8 +92,18 @@ class LastCheckpoint(Checkpoint):
     def on_exception(
         self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
     ) -> None:
-        # SIGTERM (Lightning raises SIGTERMException after the current batch) or Ctrl-C: keep the
-        # state reached so far, so that the same command with ckpt_path= resumes it
+        # SIGTERM (Lightning raises SIGTERMException after the current batch, validation
+        # included): keep the state reached, so that the same command with ckpt_path= resumes it.
+        # Any other exception (an error inside a step, Ctrl-C) can come mid-batch, after the
+        # batch was drawn from the data stream: a state saved then would resume one batch ahead,
+        # so the last resume point written at a boundary is kept
+        if not isinstance(exception, SIGTERMException):
+            log.warning(
+                "%s during training: %s keeps the last state written before it",
+                type(exception).__name__,
+                self.path,
+            )
+            return
         # a state saved inside a validation would resume it with part of its metrics lost: the
         # last write (before the batch that the validation follows) is kept instead
         if trainer.state.fn != "fit" or trainer.validating:
