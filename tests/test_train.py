@@ -340,6 +340,26 @@ def test_an_error_inside_a_step_keeps_the_resume_point_of_the_last_boundary(tmp_
     assert step == 4  # the write after the validation at step 4, not a state inside step 6
 
 
+@pytest.mark.slow
+def test_a_resume_with_other_settings_is_named_and_recorded(tmp_path, caplog):
+    # R10: a resume with another model.k_e, batch size or seed ran silently
+    run(train_cfg([*TINY, "trainer.max_steps=4", "trainer.val_check_interval=4"], tmp_path / "a"))
+    last = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    with caplog.at_level("WARNING"):
+        out = run(
+            train_cfg(
+                [*TINY, "trainer.max_steps=6", "trainer.val_check_interval=2", "seed=3", f"ckpt_path={last}"],
+                tmp_path / "b",
+            )
+        )
+    assert "resumed with other settings" in caplog.text and "seed: 0 -> 3" in caplog.text
+    meta = LMCRefiner.from_pretrained(tmp_path / "b" / "lmc_refiner.pt").meta
+    assert (
+        meta["resumed_with_changes"]["seed"] == [0, 3] and "trainer.max_steps" in meta["resumed_with_changes"]
+    )
+    assert out["global_step"] == 6
+
+
 #: a long run that SIGTERMs itself at the start of step 5 (no periodic checkpoint)
 SIGTERM_AT_5 = [
     "trainer.max_steps=100000",

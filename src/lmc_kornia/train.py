@@ -44,6 +44,7 @@ from lmc_kornia.entry_points import user_errors
 from lmc_kornia.files import write_text_atomic
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
+from lmc_kornia.training.checkpoints import RunSettings
 from lmc_kornia.training.module import LMCLightningModule
 from lmc_kornia.training.thresholds import tune_threshold
 from lmc_kornia.training.warm_start import init_from
@@ -189,6 +190,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         check_resume_checkpoint(cfg.ckpt_path)
     copied = init_from(module, cfg.init_from) if cfg.get("init_from") else 0
     callbacks = _instantiate_group(cfg.get("callbacks"))
+    legs = ("ckpt_path", "hydra", "callbacks", "logger")  # may differ between the legs of one run
+    settings = {
+        k: OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v
+        for k, v in cfg.items()
+        if k not in legs
+    }
+    settings.get("trainer", {}).pop("default_root_dir", None)
+    run_settings = RunSettings(settings)
+    callbacks.insert(0, run_settings)
     if cfg.trainer.get("enable_progress_bar") is False:  # Lightning refuses a progress bar callback then
         callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
     loggers = _instantiate_group(cfg.get("logger"))
@@ -252,6 +262,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "max_steps": cfg.trainer.get("max_steps"),
         # the per-match inputs the weight needs besides the coordinates (lmc_kornia.model.side)
         "side_info": list(final.net.conf["side_info"]),
+        "resumed_with_changes": run_settings.changes,
     }
     refiner.save_pretrained(out_dir / "lmc_refiner.pt", meta=meta)
     summary = {**meta, **_side_by_side(val_metrics, "val"), "etas": final.net.etas}

@@ -155,3 +155,44 @@ def validation_follows(trainer: L.Trainer) -> bool:
         return bool(loop._should_check_val_fx(trainer.fit_loop._data_fetcher))
     except (AttributeError, TypeError):  # another Lightning's private API
         return True
+
+
+class RunSettings(L.Callback):
+    """Keeps the run's resolved settings in its checkpoints and names what a resume changed.
+
+    A resume with other settings (``model.k_e``, ``data.batch_size``, ``seed``, a new schedule)
+    is allowed (a schedule cut short is a common, deliberate change) but never silent: every
+    changed key is logged as a warning and kept in :attr:`changes`, which ``train`` records in
+    the refiner's meta (``resumed_with_changes``).
+
+    Args:
+        settings: the run's settings (plain values); keys that may differ between the legs of
+            one run (``ckpt_path``) are left out by the caller.
+    """
+
+    def __init__(self, settings: dict[str, Any]) -> None:
+        self.settings = settings
+        self.changes: dict[str, list[Any]] = {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"settings": self.settings}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        old = _flat(state_dict.get("settings") or {})
+        new = _flat(self.settings)
+        self.changes = {
+            k: [old.get(k), new.get(k)] for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)
+        }
+        if self.changes:
+            shown = "; ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in list(self.changes.items())[:12])
+            log.warning("resumed with other settings than the run was started with: %s", shown)
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
