@@ -596,3 +596,23 @@ def test_the_two_image_numberings_cannot_be_mixed_up():
         m(d, d, lafs, lafs, (480, 640), (480, 640))  # sizes are keyword-only: hw1=, hw2=
     with pytest.raises(ValueError, match="from_lightglue"):
         r({"keypoints0": kp[None], "keypoints1": kp[None], "hw0": (480, 640), "hw1": (480, 640)})
+
+
+def test_a_prepared_cache_another_process_is_writing_is_not_called_broken(tmp_path):
+    # R9: "not a readable HDF5 cache ... move it away and prepare it again" for a cache that a
+    # running prepare holds open
+    import subprocess
+    import sys
+
+    from lmc_kornia.data.cache import read_cache
+
+    path = _named_cache(tmp_path / "c.h5", "a")
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD_LOCK, str(path), "3.0"], stdout=subprocess.PIPE, text=True
+    )
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(ValueError, match="another process has this cache open for writing") as err:
+        read_cache(path)
+    assert "move it away" not in str(err.value)
+    holder.wait(timeout=30)
+    read_cache(path).close()

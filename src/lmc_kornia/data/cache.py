@@ -57,6 +57,11 @@ def read_cache(path: str | Path) -> h5py.File:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
+        if "lock" in str(err).lower() or getattr(err, "errno", None) == 11:
+            raise ValueError(
+                f"{path}: another process has this cache open for writing (HDF5's file lock; a "
+                "prepare still running?): wait for it to finish, then read the cache"
+            ) from err
         raise ValueError(
             f"{path}: not a readable HDF5 cache ({err}); a run killed while writing can leave it so: "
             "move it away and prepare it again"
