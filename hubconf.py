@@ -1,7 +1,7 @@
 """torch.hub entry points of lmc_kornia (the shipped weights load from the package; nothing is downloaded).
 
 refiner = torch.hub.load("<path or github repo>", "pose_v2", source="local")
-matcher = torch.hub.load("<path>", "lmc_matcher", "pose-v2", source="local")
+matcher = torch.hub.load("<path>", "lmc_matcher", "pose-v3", source="local")
 """
 
 dependencies = ["torch", "kornia", "numpy", "scipy"]
@@ -20,7 +20,7 @@ def lmc_refiner(pretrained: str = "pose-v2", **kwargs) -> LMCRefiner:
     return LMCRefiner(pretrained, **kwargs)
 
 
-def lmc_matcher(pretrained: str = "pose-v2", **kwargs) -> LMCMatcher:
+def lmc_matcher(pretrained: str = "pose-v3", **kwargs) -> LMCMatcher:
     """An :class:`LMCMatcher` (descriptor matching + LMCNet, kornia's matcher slot) with a weight."""
     return LMCMatcher(pretrained, **kwargs)
 

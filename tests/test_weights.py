@@ -16,6 +16,7 @@ EXPECTED = {
     "dynamic-v1": ("image", 0, "dynamic_v1"),
     "pose-v2": ("intrinsics", 0, "pose_v2"),
     "pose-sift-v2": ("intrinsics", 134, "pose_sift_v2"),
+    "pose-v3": ("intrinsics", 0, "pose_v3"),
 }
 
 

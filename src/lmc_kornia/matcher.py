@@ -48,7 +48,8 @@ class LMCMatcher(nn.Module):
     """Descriptor matching + LMCNet with the call of kornia's ``LightGlueMatcher``.
 
     Args:
-        pretrained: a weight name (e.g. ``"pose-v2"``) or path, or an :class:`LMCRefiner`.
+        pretrained: a weight name (default ``"pose-v3"``, which reads the ratio and mutual flag
+            computed here) or path, or an :class:`LMCRefiner`.
         match_mode: kornia ``DescriptorMatcher`` mode (``"nn"``, ``"snn"``, ``"mnn"``, ``"smnn"``).
         th: its ratio threshold (``snn``/``smnn``).
         threshold: inlier threshold on the probability (None: the weight's).
@@ -66,7 +67,7 @@ class LMCMatcher(nn.Module):
 
     def __init__(
         self,
-        pretrained: str | os.PathLike | LMCRefiner = "pose-v2",
+        pretrained: str | os.PathLike | LMCRefiner = "pose-v3",
         match_mode: str = "nn",
         th: float = 0.8,
         threshold: float | None = None,

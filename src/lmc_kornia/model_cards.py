@@ -34,6 +34,7 @@ FIXED_PAIRS = {
     "dynamic-v1": "ua_detrac_MVI_20011:1-2",
     "pose-v2": "nerf_fox_a:0",
     "pose-sift-v2": "nerf_fox_a:0",
+    "pose-v3": "nerf_fox_a:0",
 }
 
 
@@ -80,8 +81,9 @@ def fixed_pair_result(weight: str, data_dir: str | Path) -> dict[str, Any]:
             "image_feats": torch.from_numpy(put["image_feats"]).float()[None],
             "geom_feats": torch.from_numpy(put["geom_feats"]).float()[None],
         }
+    side = {k: torch.from_numpy(np.asarray(put[k], dtype=np.float32))[None] for k in ("ratio", "mutual")}
     with torch.no_grad():
-        logits = refiner.score(kp[..., :2], kp[..., 2:], **calib, **feats)
+        logits = refiner.score(kp[..., :2], kp[..., 2:], **calib, **feats, **side)
     kept = (refiner.probabilities(logits) > refiner.threshold)[0].numpy()
     precision, recall, _ = prf(kept, labels)
     out: dict[str, Any] = {

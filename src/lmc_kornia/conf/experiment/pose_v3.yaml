@@ -24,9 +24,10 @@ loss:
   geom_loss_weight: 0.5
   geom_loss_start: 0
 # from pose-v2 (its geometry embedding widened by the side channels, which start at zero: step 0
-# is pose-v2); a lower start than v2's 1e-3, halved every 500 steps from step 1500. (The run
-# began with 6000 steps, halving every 1000 from 2000; at step 1141 it was cut to this schedule
-# to fit the session, the steps before unchanged: the recipe committed is the one that ran.)
+# is pose-v2); a lower start than v2's 1e-3, halved every 500 steps from step 1500, to step
+# 3500. (The run began with 6000 steps, halving every 1000 from 2000; at step 1141 it was cut to
+# 4000 steps halving every 500 from 1500, at step 2308 to 3500, to fit the session, the steps
+# before each cut unchanged: the recipe committed is the one that ran.)
 optim:
   optimizer:
     lr: 3.0e-4
@@ -34,7 +35,7 @@ optim:
   decay_every: 500
   decay_factor: 0.5
 trainer:
-  max_steps: 4000
+  max_steps: 3500
   val_check_interval: 500
 callbacks:
   model_checkpoint:
