@@ -616,3 +616,18 @@ def test_a_prepared_cache_another_process_is_writing_is_not_called_broken(tmp_pa
     assert "move it away" not in str(err.value)
     holder.wait(timeout=30)
     read_cache(path).close()
+
+
+def test_settings_of_the_wrong_type_or_size_are_refused_by_name(tmp_path):
+    # R18: data.batch_size=abc and data.n_range=5 ended in a TypeError, model.clusters=100000 in
+    # a 40 GB allocation
+    from lmc_kornia.data import SyntheticConfig, SyntheticDataModule
+
+    with pytest.raises(ValueError, match="data.batch_size must be an int >= 1, got 'abc'"):
+        SyntheticDataModule(batch_size="abc")
+    with pytest.raises(ValueError, match="n_range must be a pair"):
+        SyntheticConfig(n_range=5)
+    with pytest.raises(ValueError, match="data.val_size must be an int >= 1, got 0"):
+        SyntheticDataModule(val_size=0)
+    with pytest.raises(ValueError, match=r"clusters must be an int in \[1, 4096\], got 100000"):
+        LMCNet(clusters=100000)

@@ -214,6 +214,10 @@ def test_sharded_prepare_merges_into_the_unsharded_cache(data_dir, tmp_path):
         parts.append(tmp_path / f"part{i}.h5")
         _prepare_scenes(data_dir, parts[-1], shard=f"{i}/3", **{"source.chunk": "2"})
     merged = tmp_path / "merged.h5"
+    # R11: 2 of 3 shards gave 7 of 10 pairs silently
+    with pytest.raises(ValueError, match=r"shards of 3: missing \['1/3'\]"):
+        prepare(_cfg(source="scenes", merge=f"[{parts[0]},{parts[2]}]", output=merged))
+    assert not merged.exists()
     prepare(_cfg(source="scenes", merge=f"[{','.join(map(str, parts))}]", output=merged))
     a, b = _contents(whole), _contents(merged)
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)

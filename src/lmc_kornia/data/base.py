@@ -24,6 +24,13 @@ def worker_ignores_sigterm(worker_id: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+def check_ints(**values: tuple[object, int]) -> None:
+    """Refuse data settings that are not ints at least their bound (``name=(value, low)``), by name."""
+    for name, (value, low) in values.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"data.{name} must be an int >= {low}, got {value!r}")
+
+
 class SplitDataModule(ResumableStream, L.LightningDataModule):
     """Padded-batch loaders of ``dataset(split)`` for ``train``, ``val`` and ``test``.
 
@@ -34,6 +41,7 @@ class SplitDataModule(ResumableStream, L.LightningDataModule):
 
     def __init__(self, batch_size: int, num_workers: int, seed: int = 0) -> None:
         super().__init__()
+        check_ints(batch_size=(batch_size, 1), num_workers=(num_workers, 0))
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
 
     def dataset(self, split: str) -> Dataset:

@@ -200,6 +200,8 @@ def build_cache(
     settings = {"source": source.settings(), "features": dict(features), "cache_eigs": cache_eigs}
     written = rejected = 0
     with sigterm_raises(), open_cache(output, source.name, settings, source.normalization) as f:
+        if shard is not None:  # merge_caches checks that every shard of the partition is given
+            f.attrs["shard"] = f"{shard[0]}/{shard[1]}"
         done = done_names(f)
         todo = [j for j in jobs if not set(j["names"]) <= done]
         skipped = n_pairs - sum(len(set(j["names"]) - done) for j in todo)

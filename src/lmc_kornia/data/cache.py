@@ -216,10 +216,12 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
     output = Path(output)
     if any(Path(p).resolve() == output.resolve() for p in inputs):
         raise ValueError(f"merge: the output {output} is one of the inputs; choose another output file")
-    heads = []
+    heads, shards = [], []
     for p in inputs:
         with read_cache(p) as f:
             heads.append((str(f.attrs["source"]), cache_normalization(f), f.attrs.get("settings")))
+            shards.append(f.attrs.get("shard"))
+    _check_shards(inputs, shards)
     if len(set(heads)) != 1:
         first = heads[0]
         raise ValueError(
@@ -251,6 +253,27 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
                             f.copy(f[group][name], out[group], name=name)
                             added[group] += 1
     return added
+
+
+def _check_shards(inputs: list[str | Path], shards: list[Any]) -> None:
+    """Refuse shards of ``prepare shard=i/n`` that are not the whole partition (each once)."""
+    given = [tuple(int(v) for v in str(s).split("/")) for s in shards if s is not None]
+    if not given:
+        return
+    counts = {n for _, n in given}
+    if len(counts) != 1 or len(given) != len(shards):
+        raise ValueError(
+            "merge: the inputs are shards of different partitions (or shards and whole caches): "
+            + ", ".join(f"{p}: {s or 'not a shard'}" for p, s in zip(inputs, shards, strict=True))
+        )
+    (n,) = counts
+    seen = sorted(i for i, _ in given)
+    if seen != list(range(n)):
+        missing = sorted(set(range(n)) - set(seen))
+        twice = sorted({i for i in seen if seen.count(i) > 1})
+        raise ValueError(
+            f"merge: shards of {n}: missing {[f'{i}/{n}' for i in missing]}, given twice {twice}"
+        )
 
 
 def _head_difference(path: str | Path, first: tuple, head: tuple) -> str:

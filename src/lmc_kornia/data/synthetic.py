@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from lmc_kornia.data.base import worker_ignores_sigterm
+from lmc_kornia.data.base import check_ints, worker_ignores_sigterm
 from lmc_kornia.data.collate import pad_collate
 from lmc_kornia.data.stream import Draw, ResumableStream, item_index
 from lmc_kornia.twoview.geometry import correct_matches, essential_from_pose, pixels_to_camera, pixels_to_unit
@@ -63,7 +63,10 @@ class SyntheticConfig:
 
         def check_range(name: str, lo_min: float, hi_max: float = float("inf")) -> None:
             value = getattr(self, name)
-            if len(value) != 2 or not lo_min <= value[0] <= value[1] <= hi_max:
+            pair = isinstance(value, list | tuple) and len(value) == 2
+            if not pair or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+                raise ValueError(f"synthetic {name} must be a pair [lo, hi] of numbers, got {value!r}")
+            if not lo_min <= value[0] <= value[1] <= hi_max:
                 bounds = f"{lo_min} <= lo <= hi" + (f" <= {hi_max}" if hi_max != float("inf") else "")
                 raise ValueError(f"synthetic {name} must be [lo, hi] with {bounds}, got {list(value)}")
 
@@ -422,6 +425,7 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
         **generator: Any,
     ) -> None:
         super().__init__()
+        check_ints(batch_size=(batch_size, 1), num_workers=(num_workers, 0), val_size=(val_size, 1))
         self.same_n, self.train_virtual = same_n, train_virtual
         known = set(asdict(SyntheticConfig()))
         unknown = set(generator) - known

@@ -46,9 +46,18 @@ def _cast(f: Tensor | None, dtype: torch.dtype) -> Tensor | None:
 
 def _check_conf(c: dict[str, Any]) -> None:
     """Reject options the network cannot be built or run with, naming the option."""
-    for key, low in (("channels", 1), ("clusters", 1), ("num_blocks", 0), ("knn", 1), ("k_e", 1)):
-        if not isinstance(c[key], int) or isinstance(c[key], bool) or c[key] < low:
-            raise ValueError(f"LMCNet option {key} must be an int >= {low}, got {c[key]!r}")
+    # upper bounds far above any published setting: past them one layer's buffers alone reach
+    # tens of GB at N = 2000 (model.clusters=100000 asked for 40 GB) instead of a clear error
+    bounds = (
+        ("channels", 1, 4096),
+        ("clusters", 1, 4096),
+        ("num_blocks", 0, 64),
+        ("knn", 1, 256),
+        ("k_e", 1, 4096),
+    )
+    for key, low, high in bounds:
+        if not isinstance(c[key], int) or isinstance(c[key], bool) or not low <= c[key] <= high:
+            raise ValueError(f"LMCNet option {key} must be an int in [{low}, {high}], got {c[key]!r}")
     for key in ("image_feats_dim", "geom_feats_dim"):
         if not isinstance(c[key], int) or c[key] < 0:
             raise ValueError(f"LMCNet option {key} must be an int >= 0, got {c[key]!r}")
