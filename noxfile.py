@@ -15,6 +15,7 @@ nox.options.sessions = ["tests"]
 nox.options.reuse_existing_virtualenvs = True
 
 TORCH = os.environ.get("LMC_TORCH_SPEC", "torch==2.13.0")
+DATA = os.environ.get("LMC_KORNIA_DATA", "../shared/data")
 
 
 def _install(session: nox.Session, extras: str = "test") -> None:
@@ -55,12 +56,15 @@ def typecheck(session: nox.Session) -> None:
 def bench(session: nox.Session) -> None:
     """Benchmarks of benchmarks/, each printing one JSON document with ratios measured in one run:
     inference (bench_core.py: eigenpairs, network, LMF against scipy's eigsh; bench_batch.py:
-    batched against single calls, time and memory against N) and training (bench_train.py: the
+    batched against single calls, time and memory against N; bench_adalam.py: end to end against
+    kornia's AdaLAM on real pairs, when the data is there) and training (bench_train.py: the
     step's stages at N = 500, 1000, 2000; ``nox -s bench -- --against f1bfd7b`` adds the default
     training command against that commit)."""
     _install(session)
     session.run("python", "benchmarks/bench_core.py")
     session.run("python", "benchmarks/bench_batch.py")
+    if os.path.isdir(DATA):  # real pairs: LMCNet against kornia's AdaLAM, 1 and 2 threads
+        session.run("python", "benchmarks/bench_adalam.py", "--data", DATA)
     session.run("python", "benchmarks/bench_train.py", *session.posargs)
 
 

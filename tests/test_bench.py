@@ -6,6 +6,8 @@ import importlib.util
 import json
 import os
 
+import pytest
+
 from tests.helpers import ROOT
 
 
@@ -38,3 +40,19 @@ def test_bench_core_reports_every_timing_and_ratio():
         "ratio_lmf_precise_over_lmf",
     ):
         assert 0 < row[k] < 100, (k, row[k])
+
+
+@pytest.mark.realdata
+def test_bench_adalam_runs_on_real_pairs_and_reports_ratios(data_dir):
+    # #30: LMCNet end to end against kornia's AdaLAM on the same real putatives (timings not asserted)
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_adalam.py"), "--data", str(data_dir)]
+    cmd += ["--pairs", "1", "--rounds", "1", "--threads", "1", "--weights", "pose-v3"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout)
+    assert set(out["results"]) == {"nerf_fox_a @ 1 thread(s)", "internet_photos @ 1 thread(s)"}
+    for row in out["results"].values():
+        assert row["ms_per_pair"]["adalam"] > 0 and row["ratio_to_adalam"]["lmcnet pose-v3"] > 0
