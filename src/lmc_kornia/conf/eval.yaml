@@ -12,8 +12,8 @@ pairs_file: null
 image_dir: null           # default: the pairs file's folder
 name: null                # the name of the evaluated set in the outputs (default: the pairs file's folder or the data module)
 pruners: [none, lmf, lmcnet]
-# a named weight (pose-v3, pose-v2, pose-sift-v2, dynamic-v1, pose-v1, ...) or a path; needed by the lmcnet pruner
-checkpoint: pose-v3
+# a named weight (pose-v2: coordinates only, any dataset; pose-v3 needs pairs_file= for its descriptor cues; pose-sift-v2, dynamic-v1, ...) or a path
+checkpoint: pose-v2
 lmcnet_threshold: null    # null: the checkpoint's threshold
 pseudo_focal: 1.0         # K^{-1} models on pairs without intrinsics: K with focal this x the long side
 matching:

@@ -57,7 +57,7 @@ def read_cache(path: str | Path) -> h5py.File:
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        if "lock" in str(err).lower() or getattr(err, "errno", None) == 11:
+        if is_lock_error(err):
             raise ValueError(
                 f"{path}: another process has this cache open for writing (HDF5's file lock; a "
                 "prepare still running?): wait for it to finish, then read the cache"
@@ -72,6 +72,12 @@ def read_cache(path: str | Path) -> h5py.File:
         f.close()
         raise
     return f
+
+
+def is_lock_error(err: OSError) -> bool:
+    """Whether h5py's ``OSError`` is HDF5's file lock held by another process ("unable to lock
+    file, errno = 11"), not a damaged file (whose messages can hold "sblock")."""
+    return "unable to lock file" in str(err).lower() or getattr(err, "errno", None) == 11
 
 
 def check_schema(f: h5py.File, path: Path) -> None:

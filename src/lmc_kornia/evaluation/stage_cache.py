@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 import torch
 
-from lmc_kornia.data.cache import drop_partial, write_group
+from lmc_kornia.data.cache import drop_partial, is_lock_error, write_group
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.io import read_gray
 from lmc_kornia.twoview.matching import match_attributes
@@ -51,7 +51,7 @@ def open_locked(path: Path, mode: str, timeout_s: float | None = None) -> h5py.F
         try:
             return h5py.File(path, mode)
         except OSError as err:
-            locked = "lock" in str(err).lower() or getattr(err, "errno", None) == 11
+            locked = is_lock_error(err)
             if not locked or time.monotonic() > deadline:
                 if locked:
                     raise OSError(
