@@ -631,3 +631,21 @@ def test_settings_of_the_wrong_type_or_size_are_refused_by_name(tmp_path):
         SyntheticDataModule(val_size=0)
     with pytest.raises(ValueError, match=r"clusters must be an int in \[1, 4096\], got 100000"):
         LMCNet(clusters=100000)
+
+
+def test_a_full_disk_stops_a_cache_write_cleanly_before_hdf5_fails(tmp_path, monkeypatch):
+    # R14: a full disk during prepare ended in a segfault (exit 139) inside HDF5's write
+    import shutil
+    from collections import namedtuple
+
+    from lmc_kornia.data import cache
+
+    path = _named_cache(tmp_path / "c.h5", "a", n=2)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10 << 20, 9 << 20, 1 << 20))
+    with cache.open_cache(path, "pairs", {"kind": "test"}) as f, pytest.raises(cache.DiskFullError) as err:
+        cache.write_pair(f, "a9", {"pixels": np.zeros((50, 4)), "labels": np.ones(50)})
+    assert err.value.errno == 28 and "every entry written so far is kept" in str(err.value)
+    monkeypatch.undo()
+    with cache.read_cache(path) as f:  # consistent, the pairs before the full disk kept
+        assert sorted(f["pairs"]) == ["a0", "a1"]

@@ -9,6 +9,7 @@ instead of a bare ``ModuleNotFoundError``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib
 import importlib.util
 import logging
@@ -59,10 +60,16 @@ hloc_filter = _run("hloc_filter")
 def user_errors(command: str) -> Iterator[None]:
     """Exit with status 2 and ``lmc_kornia <command>: error: <message>`` on stderr, without a
     traceback, for the errors that mean a bad input or setting (``ValueError``,
-    ``FileNotFoundError``); anything else is a bug and keeps its traceback."""
+    ``FileNotFoundError``) or a full disk (``ENOSPC``); anything else is a bug and keeps its
+    traceback."""
     try:
         yield
     except (ValueError, FileNotFoundError) as err:
         logging.getLogger(f"lmc_kornia.{command}").debug("user error", exc_info=True)
         print(f"lmc_kornia {command}: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        print(f"lmc_kornia {command}: error: {err.strerror or err}", file=sys.stderr)
         sys.exit(2)

@@ -23,6 +23,7 @@ leave the file unreadable: HDF5 files appended in place are not crash-safe.
 
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 from pathlib import Path
@@ -166,6 +167,7 @@ def write_group(
     a run interrupted mid-write leaves a ``.partial`` group, which :func:`drop_partial` removes.
     ``dtype``: arrays are stored in it (None: as they are); 2-D arrays are chunked by rows.
     """
+    check_free_space(Path(parent.file.filename), arrays)
     tmp = parent.create_group(name + _TMP)
     for key, value in arrays.items():
         arr = np.asarray(value, dtype=dtype)
@@ -175,6 +177,32 @@ def write_group(
         tmp.attrs[key] = str(value)
     parent.move(name + _TMP, name)
     parent.file.flush()
+
+
+#: free space kept beyond a group's size: HDF5's metadata and the file's close need some
+HEADROOM_BYTES = 8 << 20
+
+
+class DiskFullError(OSError):
+    """Too little free disk space to write the next group; the file holds every group before it."""
+
+
+def check_free_space(path: Path, arrays: dict[str, Any]) -> None:
+    """Raise :class:`DiskFullError` unless the disk of ``path`` has room for ``arrays`` and headroom.
+
+    Checked before a group is written: HDF5 hit by a full disk mid-write raises from object
+    finalisers and can end the process in a segfault (exit 139, the file in an unknown state);
+    refused before the write, the file stays consistent and the same command resumes later.
+    """
+    need = sum(np.asarray(v).nbytes for v in arrays.values()) + HEADROOM_BYTES
+    free = shutil.disk_usage(path.parent).free
+    if free < need:
+        raise DiskFullError(
+            errno.ENOSPC,
+            f"{path}: the disk is (nearly) full ({free / 2**20:.1f} MiB free, the next entry needs about "
+            f"{need / 2**20:.1f} MiB); every entry written so far is kept: free some space and run the "
+            "same command again to resume",
+        )
 
 
 def drop_partial(group: h5py.Group) -> int:
