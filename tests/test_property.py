@@ -192,3 +192,79 @@ def test_command_line_tools_exit_2_with_a_message_naming_the_bad_input(command, 
     assert f"lmc_kornia {command}: error:" in res.stderr and named in res.stderr
     assert "Traceback" not in res.stderr
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "o.h5").exists()
+
+
+def _hloc_case(rng: np.random.Generator, folder) -> tuple:
+    import h5py
+
+    n0, n1 = int(rng.integers(0, 40)), int(rng.integers(1, 40))
+    feats, matches, pairs = folder / "features.h5", folder / "matches.h5", folder / "pairs.txt"
+    kind = rng.choice(
+        [
+            "plain",
+            "no_keypoints",
+            "no_size",
+            "nan_kpts",
+            "bad_index",
+            "short_matches",
+            "float_matches",
+            "no_scores",
+            "missing_image",
+            "missing_pair",
+            "bad_pairs_line",
+            "no_descriptors",
+        ]
+    )
+    with h5py.File(feats, "w") as f:
+        for name, n in (("a.jpg", n0), ("b.jpg", n1)):
+            if kind == "missing_image" and name == "b.jpg":
+                continue
+            g = f.create_group(name)
+            if kind != "no_keypoints":
+                k = rng.random((n, 2)) * 400
+                if kind == "nan_kpts" and n:
+                    k[0, 0] = np.nan
+                g["keypoints"] = k.astype(np.float32)
+            if kind != "no_descriptors":
+                g["descriptors"] = rng.random((16, n)).astype(np.float32)
+            if kind != "no_size":
+                g["image_size"] = np.array([640, 480])
+    with h5py.File(matches, "w") as f:
+        if kind != "missing_pair":
+            m = np.where(rng.random(n0) < 0.7, rng.integers(0, n1, n0), -1).astype(np.int32)
+            if kind == "bad_index" and n0:
+                m[0] = n1 + 5
+            if kind == "short_matches":
+                m = m[: max(n0 - 1, 0)]
+            if kind == "float_matches":
+                m = m.astype(np.float32) + 0.5
+            g = f.create_group("a.jpg/b.jpg")
+            g["matches0"] = m
+            if kind != "no_scores":
+                g["matching_scores0"] = rng.random(len(m)).astype(np.float16)
+    pairs.write_text("a.jpg\n" if kind == "bad_pairs_line" else "a.jpg b.jpg\n")
+    return feats, matches, pairs, kind
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_hloc_filter_gives_clear_errors_or_a_complete_output(seed, tmp_path):
+    # #26: malformed hloc files give a ValueError naming the file, image or pair, never a raw
+    # KeyError/IndexError, and never a partial output
+    from lmc_kornia.hloc import filter_matches
+
+    refiner = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4).eval()
+    rng = np.random.default_rng(300 + seed)
+    for i in range(25):
+        folder = tmp_path / f"c{i}"
+        folder.mkdir()
+        feats, matches, pairs, kind = _hloc_case(rng, folder)
+        out = folder / "out.h5"
+        try:
+            counts = filter_matches(feats, matches, pairs, out, refiner)
+        except (ValueError, FileNotFoundError) as err:
+            assert str(err), kind
+            named = ("a.jpg", "b.jpg", str(feats), str(matches), str(pairs))
+            assert any(n in str(err) for n in named), (kind, str(err))
+            assert not out.exists() and not [p for p in folder.iterdir() if p.name.startswith(".")], kind
+            continue
+        assert out.is_file() and counts["pairs"] + counts["missing"] == 1, kind

@@ -148,7 +148,11 @@ def filter_matches(
                     continue
                 done.add(key)
                 a, b = (n1, n0) if reverse else (n0, n1)  # stored orientation: matches0 indexes a's keypoints
-                _filter_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal, counts)
+                try:
+                    _filter_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal, counts)
+                except ValueError as err:
+                    msg = str(err)
+                    raise ValueError(msg if f"{n0} {n1}" in msg else f"pair {n0} {n1}: {msg}") from err
     return counts
 
 
