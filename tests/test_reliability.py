@@ -649,3 +649,52 @@ def test_a_full_disk_stops_a_cache_write_cleanly_before_hdf5_fails(tmp_path, mon
     monkeypatch.undo()
     with cache.read_cache(path) as f:  # consistent, the pairs before the full disk kept
         assert sorted(f["pairs"]) == ["a0", "a1"]
+
+
+def test_remaining_unchecked_settings_are_refused_by_name(tmp_path, caplog):
+    # R17/R18: model.use_cr=maybe stored as a string, hloc_filter threshold=2 and evaluate
+    # lmcnet_threshold=5 accepted, an empty cache's error without its file, init_from another
+    # architecture with an INFO line only
+    from lmc_kornia.data import PreparedPairs
+    from lmc_kornia.data.cache import open_cache
+    from lmc_kornia.hloc_filter import run as hloc_run
+    from lmc_kornia.training.warm_start import init_from
+    from lmc_kornia.twoview.pruners import LMCNetPruner
+    from tests.helpers import CONF, compose
+
+    with pytest.raises(ValueError, match="use_cr must be true or false, got 'maybe'"):
+        LMCNet(use_cr="maybe")
+    with pytest.raises(ValueError, match=r"lmcnet_threshold .* in \[0, 1\], got 5"):
+        LMCNetPruner("pose-v2", threshold=5)
+    cfg = compose(
+        "hloc_filter",
+        ["features=f.h5", "matches=m.h5", "pairs=p.txt", "output=o.h5", "threshold=2"],
+        config_dir=CONF / "hloc",
+    )
+    with pytest.raises(ValueError, match=r"threshold .* in \[0, 1\], got 2"):
+        hloc_run(cfg)
+    empty = tmp_path / "empty.h5"
+    open_cache(empty, "pairs").close()
+    with pytest.raises(ValueError, match="empty.h5: the cache holds no pairs"):
+        PreparedPairs(empty)
+    module = LMCLightningModule(model={"channels": 16, "clusters": 8, "num_blocks": 1, "k_e": 8}, lmf=None)
+    with caplog.at_level("WARNING"):
+        init_from(module, "pose-v2")  # another width: few tensors fit
+    assert "another architecture?" in caplog.text
+
+
+def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatch):
+    # R13: save_pretrained wrote in place (a full disk or a kill mid-write destroyed the old weight)
+    r = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4)
+    path = r.save_pretrained(tmp_path / "w.pt")
+    before = path.read_bytes()
+
+    def half_then_fail(obj, f, *a, **k):
+        with open(f, "wb") as fh:
+            fh.write(before[: len(before) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        r.save_pretrained(path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["w.pt"]

@@ -32,6 +32,8 @@ def run(cfg: DictConfig) -> dict[str, int]:
     for key in ("features", "matches", "pairs", "output"):
         if not cfg.get(key):
             raise ValueError(f"hloc_filter needs {key}=<path> (features, matches, pairs, output)")
+    if cfg.threshold is not None and not 0.0 <= float(cfg.threshold) <= 1.0:
+        raise ValueError(f"threshold is on the inlier probability and must be in [0, 1], got {cfg.threshold}")
     refiner = LMCRefiner.from_pretrained(cfg.checkpoint)
     if cfg.threshold is not None:
         refiner.threshold = float(cfg.threshold)

@@ -60,6 +60,11 @@ class PreparedPairs(Dataset):
             self.source = str(f.attrs["source"])
             self.normalization = cache_normalization(f)
             self.names = sorted(n for n in f["pairs"] if not n.endswith(".partial"))
+            if not self.names:
+                raise ValueError(
+                    f"{self.path}: the cache holds no pairs (a prepare that rejected every pair, or was "
+                    "stopped before the first)"
+                )
             for name in self.names:
                 g = f["pairs"][name]
                 for key, ndim in REQUIRED.items():

@@ -61,6 +61,9 @@ def _check_conf(c: dict[str, Any]) -> None:
     for key in ("image_feats_dim", "geom_feats_dim"):
         if not isinstance(c[key], int) or c[key] < 0:
             raise ValueError(f"LMCNet option {key} must be an int >= 0, got {c[key]!r}")
+    for key in ("use_lc", "use_cr"):
+        if not isinstance(c[key], bool):
+            raise ValueError(f"LMCNet option {key} must be true or false, got {c[key]!r}")
     if not c["sigma"] > 0:
         raise ValueError(f"LMCNet option sigma must be > 0, got {c['sigma']!r}")
     if not 0 <= c["min_weight"] <= 1:

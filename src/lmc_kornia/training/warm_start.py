@@ -29,4 +29,12 @@ def init_from(module: LMCLightningModule, source: str) -> int:
     mine.update(same)
     module.net.load_state_dict(mine)
     log.info("initialised %d of %d tensors from %s", len(same), len(mine), source)
+    if len(same) < 0.5 * len(mine):
+        log.warning(
+            "init_from=%s: only %d of %d tensors fit this model (another architecture?); the rest "
+            "start from random values",
+            source,
+            len(same),
+            len(mine),
+        )
     return len(same)

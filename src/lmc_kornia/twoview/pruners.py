@@ -265,6 +265,10 @@ class LMCNetPruner(Pruner):
     def __init__(
         self, checkpoint: str, threshold: float | None = None, pseudo_focal: float | None = 1.0
     ) -> None:
+        if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
+            raise ValueError(
+                f"lmcnet_threshold is on the inlier probability and must be in [0, 1], got {threshold}"
+            )
         self.refiner = LMCRefiner.from_pretrained(checkpoint).eval()
         self.pseudo_focal = pseudo_focal
         self.threshold = self.refiner.threshold if threshold is None else threshold
