@@ -698,3 +698,19 @@ def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatc
     with pytest.raises(OSError, match="No space left"):
         r.save_pretrained(path)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["w.pt"]
+
+
+@pytest.mark.realdata
+def test_prepare_checks_every_image_of_a_pairs_file_before_any_work(tmp_path, data_dir):
+    # R18: prepare aborted mid-run on a missing image instead of checking up front
+    from lmc_kornia.prepare import prepare
+    from tests.helpers import prepare_cfg
+
+    fox = data_dir / "nerf_fox_a"
+    lines = (fox / "pairs_with_gt.txt").read_text().splitlines()[:3]
+    lines.append(lines[0].replace("images/0001.jpg", "images/missing.jpg", 1))
+    (tmp_path / "pairs.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "c.h5"
+    with pytest.raises(FileNotFoundError, match=r"1 image\(s\) of its pairs not found.*missing.jpg"):
+        prepare(prepare_cfg(source="pairs", pairs_file=tmp_path / "pairs.txt", image_dir=fox, output=out))
+    assert not out.exists()

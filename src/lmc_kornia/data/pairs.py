@@ -41,7 +41,14 @@ class PairsFileSource:
         return {"label_threshold_px": self.label_threshold_px, "image_dir": str(root.resolve())}
 
     def jobs(self) -> Iterator[dict[str, Any]]:
-        for e in read_pairs_file(self.pairs_file, self.image_dir):
+        entries = read_pairs_file(self.pairs_file, self.image_dir)
+        # every image checked up front: a missing one stopped the run mid-way, hours in
+        missing = sorted({str(p) for e in entries for p in (e.image0, e.image1) if not Path(p).is_file()})
+        if missing:
+            raise FileNotFoundError(
+                f"{self.pairs_file}: {len(missing)} image(s) of its pairs not found, e.g. {missing[:3]}"
+            )
+        for e in entries:
             yield {"names": [e.name], "entry": e}
 
     def compute(self, job: dict[str, Any], features: dict[str, Any]) -> list:
