@@ -63,8 +63,11 @@ class SyntheticConfig:
 
         def check_range(name: str, lo_min: float, hi_max: float = float("inf")) -> None:
             value = getattr(self, name)
-            pair = isinstance(value, list | tuple) and len(value) == 2
-            if not pair or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            try:  # any sequence (a list, a tuple, OmegaConf's ListConfig), not a number or a string
+                seq = () if isinstance(value, str) else tuple(value)
+            except TypeError:
+                seq = ()
+            if len(seq) != 2 or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in seq):
                 raise ValueError(f"synthetic {name} must be a pair [lo, hi] of numbers, got {value!r}")
             if not lo_min <= value[0] <= value[1] <= hi_max:
                 bounds = f"{lo_min} <= lo <= hi" + (f" <= {hi_max}" if hi_max != float("inf") else "")
