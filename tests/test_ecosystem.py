@@ -22,6 +22,14 @@ def _fox_pair(data_dir, index=0):
     return e, read_gray(e.image0), read_gray(e.image1)
 
 
+def _fox_putatives(data_dir, num_features):
+    """The first nerf_fox_a pair's entry and its OpenCV SIFT + NN putatives."""
+    from lmc_kornia.twoview.matching import detect_and_match
+
+    e, im0, im1 = _fox_pair(data_dir)
+    return e, detect_and_match(im0, im1, {"num_features": num_features})
+
+
 @pytest.mark.realdata
 def test_lmc_matcher_keeps_what_matching_then_the_refiner_keeps(data_dir):
     import kornia.feature as KF
@@ -125,10 +133,8 @@ def test_exported_network_runs_in_onnxruntime_like_eager(data_dir, tmp_path):
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
     from lmc_kornia.model.export import export_onnx, export_program, graph_inputs
-    from lmc_kornia.twoview.matching import detect_and_match
 
-    e, im0, im1 = _fox_pair(data_dir)
-    put = detect_and_match(im0, im1, {"num_features": 1000})
+    e, put = _fox_putatives(data_dir, 1000)
     refiner = LMCRefiner.from_pretrained("pose-v1")
     px = torch.from_numpy(put["pixels"]).double()[None]
     xs = refiner.normalize(
@@ -435,10 +441,8 @@ def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
     from lmc_kornia.model.export import export_onnx, extra_inputs
-    from lmc_kornia.twoview.matching import detect_and_match
 
-    e, im0, im1 = _fox_pair(data_dir)
-    put = detect_and_match(im0, im1, {"num_features": 800})
+    e, put = _fox_putatives(data_dir, 800)
     px = torch.from_numpy(put["pixels"]).float()
     data = {
         "keypoints0": px[:, :2],

@@ -152,6 +152,19 @@ def parse_shard(shard: str | None) -> tuple[int, int] | None:
     return i, n
 
 
+def partition_gaps(indices: list[int], n: int) -> tuple[list[int], list[int]]:
+    """The shards of ``0..n-1`` missing from ``indices`` and those given twice (both sorted):
+    what a merge of ``shard=i/n`` runs (``prepare``'s caches, ``evaluate``'s results) checks.
+
+    Example:
+        >>> partition_gaps([0, 2, 2], 4)
+        ([1, 3], [2])
+    """
+    missing = sorted(set(range(n)) - set(indices))
+    twice = sorted({i for i in indices if indices.count(i) > 1})
+    return missing, twice
+
+
 def build_cache(
     source: Source,
     output: str | Path,

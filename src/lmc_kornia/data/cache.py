@@ -291,7 +291,9 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
 
 def _check_shards(inputs: list[str | Path], shards: list[Any]) -> None:
     """Refuse shards of ``prepare shard=i/n`` that are not the whole partition (each once)."""
-    given = [tuple(int(v) for v in str(s).split("/")) for s in shards if s is not None]
+    from lmc_kornia.data.build import parse_shard, partition_gaps
+
+    given = [parse_shard(s) for s in shards if s is not None]
     if not given:
         return
     counts = {n for _, n in given}
@@ -301,10 +303,8 @@ def _check_shards(inputs: list[str | Path], shards: list[Any]) -> None:
             + ", ".join(f"{p}: {s or 'not a shard'}" for p, s in zip(inputs, shards, strict=True))
         )
     (n,) = counts
-    seen = sorted(i for i, _ in given)
-    if seen != list(range(n)):
-        missing = sorted(set(range(n)) - set(seen))
-        twice = sorted({i for i in seen if seen.count(i) > 1})
+    missing, twice = partition_gaps([i for i, _ in given], n)
+    if missing or twice:
         raise ValueError(
             f"merge: shards of {n}: missing {[f'{i}/{n}' for i in missing]}, given twice {twice}"
         )

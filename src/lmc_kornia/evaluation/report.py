@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lmc_kornia.data.build import partition_gaps
 from lmc_kornia.evaluation.metrics import pose_auc, pose_error_deg, pose_map, prf
 from lmc_kornia.files import atomic_path
 from lmc_kornia.twoview.estimators import PairPose, calibrated
@@ -137,10 +138,8 @@ def merge_shard_results(docs: list[dict[str, Any]]) -> tuple[dict[str, list[dict
     if len(counts) != 1:
         raise ValueError(f"the shards split the pairs differently: {sorted({f'{i}/{n}' for i, n in shards})}")
     (n,) = counts
-    seen = sorted(int(i) for i, _ in shards)
-    if seen != list(range(n)):
-        missing = sorted(set(range(n)) - set(seen))
-        twice = sorted({i for i in seen if seen.count(i) > 1})
+    missing, twice = partition_gaps([int(i) for i, _ in shards], n)
+    if missing or twice:
         raise ValueError(f"shards of {n}: missing {missing}, given twice {twice}")
     for key in ("dataset",):
         vals = {d[key] for d in docs}
