@@ -31,9 +31,9 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
 import lmc_kornia
-from lmc_kornia.evaluate import evaluate
+from lmc_kornia.cli.evaluate import evaluate
+from lmc_kornia.cli.prepare import prepare
 from lmc_kornia.model.weights import known_weights
-from lmc_kornia.prepare import prepare
 
 CONF = Path(lmc_kornia.__file__).parent / "conf"
 WEIGHTS = {

@@ -86,7 +86,7 @@ def train_cfg(overrides: list[str], out_dir: Path | str | None = None) -> DictCo
 
 def run_steps(overrides, out_dir, steps):
     """Train ``steps`` steps of the TINY model on file-backed data (``overrides``), validating at the end."""
-    from lmc_kornia.train import run
+    from lmc_kornia.cli.train import run
 
     steps_ = [f"trainer.max_steps={steps}", f"trainer.val_check_interval={steps}"]
     return run(train_cfg([*TINY_FILES, *overrides, *steps_], out_dir))  # overrides may null a TINY group

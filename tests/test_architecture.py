@@ -5,16 +5,37 @@ from __future__ import annotations
 import ast
 import importlib
 import pkgutil
+import subprocess
+import sys
 from pathlib import Path
 
 import lmc_kornia
 
 PACKAGE = Path(lmc_kornia.__file__).parent
-#: the command-line modules (python -m lmc_kornia.<name>): the only ones that compose Hydra configs
-CLIS = {"train", "evaluate", "prepare", "hloc_filter", "model_cards"}
+#: the command-line modules: lmc_kornia.cli and the python -m names that forward to it; the only
+#: ones that compose Hydra configs
+COMMANDS = {"train", "evaluate", "prepare", "hloc_filter"}
+CLIS = {"cli", *COMMANDS}
+#: the layers, lowest first (docs/architecture.md): a module imports only from lower layers or its
+#: own unit; units of one layer do not import each other
+LAYERS = [
+    {"_version", "checks", "files", "runtime"},
+    {"graph"},
+    {"model"},
+    {"lmf", "refiner"},
+    {"matcher", "adapters"},
+    {"twoview"},
+    {"data"},
+    {"training", "evaluation", "hloc"},
+    {"conf"},
+    {"cli"},
+    COMMANDS,
+]
+RANK = {unit: i for i, layer in enumerate(LAYERS) for unit in layer}
 
 
 def _imports(path: Path) -> set[str]:
+    """Every module ``path`` imports, at the top or inside a function."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -22,6 +43,10 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             out.add(node.module)
     return out
+
+
+def _unit(module: str) -> str:
+    return module.split(".")[1] if module.count(".") else "<root>"
 
 
 def _modules():
@@ -41,12 +66,76 @@ def test_no_library_module_imports_hydra_or_omegaconf():
 
 
 def test_nothing_imports_a_command_line_module():
-    clis = {f"lmc_kornia.{c}" for c in CLIS}
-    offenders = {name: sorted(_imports(path) & clis) for name, path in _modules()}
-    assert not {k: v for k, v in offenders.items() if v and k not in clis}
+    offenders = {
+        name: sorted(m for m in _imports(path) if m.startswith("lmc_kornia.") and _unit(m) in CLIS)
+        for name, path in _modules()
+        if _unit(name) not in CLIS
+    }
+    assert not {k: v for k, v in offenders.items() if v}
+
+
+def test_every_unit_has_a_layer_and_imports_only_from_lower_layers():
+    units = {_unit(name) for name, _ in _modules()} - {"<root>"}
+    assert units <= set(RANK), (
+        f"units without a layer (add them to LAYERS and docs/architecture.md): {units - set(RANK)}"
+    )
+    upward = {}
+    for name, path in _modules():
+        src = _unit(name)
+        if src == "<root>":  # the package root gathers the API: it may import anything but the commands
+            continue
+        bad = sorted(
+            m
+            for m in _imports(path)
+            if m.startswith("lmc_kornia")
+            and _unit(m) != src
+            and (m == "lmc_kornia" or RANK[_unit(m)] >= RANK[src])
+        )
+        if bad:
+            upward[name] = bad
+    assert not upward, f"imports from the same or a higher layer: {upward}"
+
+
+def test_no_import_cycle_between_modules():
+    names = {name for name, _ in _modules()}
+    graph = {
+        name: {m for m in _imports(path) if m in names and m != name and not name.startswith(m + ".")}
+        for name, path in _modules()
+    }
+    state: dict[str, int] = {}
+
+    def visit(node: str, stack: list[str]) -> list[str] | None:
+        state[node] = 1
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                return [*stack, node, nxt]
+            if nxt not in state and (cycle := visit(nxt, [*stack, node])):
+                return cycle
+        state[node] = 2
+        return None
+
+    for name in sorted(graph):
+        if name not in state:
+            assert (cycle := visit(name, [])) is None, f"import cycle: {' -> '.join(cycle)}"
 
 
 def test_every_module_imports_and_has_a_docstring():
     for name, _ in _modules():
         mod = importlib.import_module(name)
         assert mod.__doc__ and mod.__doc__.strip(), name
+
+
+def test_the_readers_of_data_formats_do_not_need_lightning():
+    # #28: data/__init__ loaded every DataModule, so hloc.read_cameras and the COLMAP and cache
+    # readers imported Lightning
+    code = (
+        "import sys\n"
+        "from lmc_kornia.hloc import read_cameras\n"
+        "from lmc_kornia.data.colmap import read_model\n"
+        "from lmc_kornia.data.cache import read_cache\n"
+        "assert not [m for m in sys.modules if m.split('.')[0] in ('lightning', 'pytorch_lightning')]\n"
+        "import lmc_kornia.data as d\n"
+        "assert d.PreparedDataModule.__module__ == 'lmc_kornia.data.prepared' and 'sample_pair' in dir(d)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lmc_kornia.data import SyntheticConfig, SyntheticDataModule, pad_collate, sample_pair
-from lmc_kornia.training.losses import symmetric_epipolar_distance
+from lmc_kornia.twoview.epipolar import symmetric_epipolar_distance
 
 
 def _essential(it):

@@ -30,8 +30,6 @@ COMMANDS = {
     "prepare": (CONF, "prepare"),
     "hloc_filter": (CONF / "hloc", "hloc_filter"),
 }
-#: argparse commands: their documented --flags must be in their --help
-ARGPARSE = {"model_cards"}
 #: the shell variables the docs use
 SHELL_VARS = {"D": "../shared/data", "IM": "['a.jpg','b.jpg']", "LMC_PREPARED": "outputs/prepared"}
 
@@ -87,21 +85,13 @@ COMMAND_LINES = doc_commands()
 
 def test_the_docs_have_commands_of_every_cli():
     modules = {cmd.split()[2].removeprefix("lmc_kornia.") for _, cmd in COMMAND_LINES}
-    assert modules == set(COMMANDS) | ARGPARSE, modules
+    assert modules == set(COMMANDS), modules
 
 
 @pytest.mark.parametrize(("where", "cmd"), COMMAND_LINES, ids=[f"{w}:{c[:70]}" for w, c in COMMAND_LINES])
 def test_every_documented_command_composes(where, cmd, tmp_path):
     args = shlex.split(_expand(cmd), comments=True)[2:]
     module = args.pop(0).removeprefix("lmc_kornia.")
-    if module in ARGPARSE:
-        res = subprocess.run(
-            [sys.executable, "-m", f"lmc_kornia.{module}", "--help"], capture_output=True, text=True
-        )
-        assert res.returncode == 0, res.stderr[-2000:]
-        flags = [a.split("=")[0] for a in args if a.startswith("--")]
-        assert all(f in res.stdout for f in flags), f"{where}: {cmd}: flags not in --help:\n{res.stdout}"
-        return
     assert module in COMMANDS, f"{where}: unknown command {module}"
     config_dir, name = COMMANDS[module]
     if "--help" in args or "--cfg" in args:  # cheap: run it

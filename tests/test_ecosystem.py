@@ -226,7 +226,7 @@ def test_sharded_evaluate_merges_into_the_unsharded_report(tmp_path):
     """evaluate shard=0/3..2/3 then merge=[...]: the same per-pair rows and summary as one run."""
     import json
 
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
     from tests.helpers import eval_cfg
 
     common = ["progress=false", "plots=false", "visualize=0", "max_pairs=5", "pruners=[none,oracle,lmf]"]
@@ -308,10 +308,75 @@ def test_hloc_filter_filters_a_pair_listed_in_both_orders_once(data_dir, tmp_pat
         assert np.array_equal(fa[key]["matches0"], fb[key]["matches0"])
 
 
+@pytest.mark.realdata
+@pytest.mark.parametrize("weight", ["pose-v2", "pose-v3"])
+def test_hloc_filter_in_batches_gives_the_verdicts_of_one_pair_at_a_time(weight, data_dir, tmp_path):
+    # #27 item 5: pairs scored in batched refiner calls, the same matches0 as one call per pair
+    from lmc_kornia.hloc import filter_matches
+
+    names = _write_hloc(tmp_path, data_dir)
+    pairs = tmp_path / "all.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n{names[2]} {names[0]}\n{names[1]} {names[2]}\n")
+    refiner = LMCRefiner.from_pretrained(weight)
+    f, m = tmp_path / "features.h5", tmp_path / "matches.h5"
+    one = filter_matches(f, m, pairs, tmp_path / "one.h5", refiner, batch_size=1, device="cpu")
+    many = filter_matches(f, m, pairs, tmp_path / "many.h5", refiner, batch_size=8, device="auto")
+    two = filter_matches(
+        f, m, pairs, tmp_path / "two.h5", refiner, batch_size=2
+    )  # a full and a partial batch
+    assert one == many == two and one["pairs"] == 3 and one["rejected"] > 0
+    with (
+        h5py.File(tmp_path / "one.h5") as a,
+        h5py.File(tmp_path / "many.h5") as b,
+        h5py.File(tmp_path / "two.h5") as c,
+    ):
+        for key in ("db-0001.jpg/db-0006.jpg", "query-0012.jpg/db-0001.jpg", "db-0006.jpg/query-0012.jpg"):
+            for ds in ("matches0", "matching_scores0"):
+                assert np.array_equal(a[key][ds], b[key][ds]) and np.array_equal(a[key][ds], c[key][ds])
+    for bad, match in ((0, "batch_size must be an int >= 1"), (2.5, "batch_size must be")):
+        with pytest.raises(ValueError, match=match):
+            filter_matches(f, m, pairs, tmp_path / "x.h5", refiner, batch_size=bad)
+    with pytest.raises(ValueError, match="device must be"):
+        filter_matches(f, m, pairs, tmp_path / "x.h5", refiner, device="tpu9")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            filter_matches(f, m, pairs, tmp_path / "x.h5", refiner, device="cuda")
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_hloc_pair_keys_and_pairs_lists_follow_hlocs_layout(tmp_path):
+    # #27 item 10: hloc's own conventions (hloc/utils/io.py and parsers.py), as facts:
+    # names_to_pair joins with "/" after "/" -> "-" in each name; names_to_pair_old joins with "_";
+    # find_pair tries (0, 1) then (1, 0) in the new layout, then both in the old one; a pairs
+    # list is "name0 name1" per line, empty lines skipped
+    from lmc_kornia.hloc import find_pair, names_to_pair, read_pairs
+
+    assert names_to_pair("db/a.jpg", "query/b c.jpg") == "db-a.jpg/query-b c.jpg"
+    assert names_to_pair("db/a.jpg", "query/b.jpg", "_") == "db-a.jpg_query-b.jpg"
+    path = tmp_path / "m.h5"
+    with h5py.File(path, "w") as f:
+        f.create_group("x-1.jpg/y-2.jpg")  # a nested group: hloc's layout since 2021
+        f.create_group("p.jpg_q.jpg")  # the old flat key
+        f.create_group("u.jpg/v.jpg")
+        f.create_group("u.jpg_v.jpg")  # both layouts: the new one wins
+    with h5py.File(path, "r") as f:
+        assert find_pair(f, "x/1.jpg", "y/2.jpg") == ("x-1.jpg/y-2.jpg", False)
+        assert find_pair(f, "y/2.jpg", "x/1.jpg") == ("x-1.jpg/y-2.jpg", True)
+        assert find_pair(f, "q.jpg", "p.jpg") == ("p.jpg_q.jpg", True)
+        assert find_pair(f, "v.jpg", "u.jpg") == ("u.jpg/v.jpg", True)
+        assert find_pair(f, "x/1.jpg", "p.jpg") is None
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("db/a.jpg query/b.jpg\n\nquery/b.jpg db/c.jpg\n")  # as pairs_from_retrieval writes
+    assert read_pairs(pairs) == [("db/a.jpg", "query/b.jpg"), ("query/b.jpg", "db/c.jpg")]
+    pairs.write_text("db/a.jpg\n")
+    with pytest.raises(ValueError, match=r"pairs.txt:1: expected 'name0 name1'"):
+        read_pairs(pairs)
+
+
 def test_evaluate_merge_refuses_shards_of_other_settings_and_its_own_shard_as_output(tmp_path):
     # R6: shards run with other checkpoints, thresholds or max_pairs were joined into one row;
     # R12: merge into a shard's folder overwrote that shard
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
     from tests.helpers import eval_cfg
 
     common = ["progress=false", "plots=false", "visualize=0", "pruners=[none,lmf]"]
@@ -349,11 +414,12 @@ importlib.util.find_spec = lambda n, *a: None if n.split(".")[0] in {BLOCKED} el
 
 @pytest.mark.parametrize("command", ["train", "evaluate", "prepare", "hloc_filter"])
 def test_each_console_script_of_a_core_install_says_which_extra_it_needs(command):
-    from lmc_kornia.entry_points import NEEDS
+    from lmc_kornia.cli.entry_points import NEEDS
 
     blocked = '"hydra", "omegaconf", "lightning", "torchmetrics", "h5py", "cv2", "matplotlib"'
     code = _CORE_ONLY.replace("{BLOCKED}", "{" + blocked + "}")
-    code += f"sys.argv = ['lmc', '--help']\nfrom lmc_kornia import entry_points\nentry_points.{command}()\n"
+    code += "sys.argv = ['lmc', '--help']\nfrom lmc_kornia.cli import entry_points\n"
+    code += f"entry_points.{command}()\n"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2, res.stderr[-2000:]
     assert f'pip install "lmc_kornia[{NEEDS[command][0]}]"' in res.stderr and "Traceback" not in res.stderr

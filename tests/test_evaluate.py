@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from lmc_kornia import LMCRefiner
+from lmc_kornia.cli.evaluate import evaluate
 from lmc_kornia.data.mismatch import MismatchPairs, read_mismatch_mat
-from lmc_kornia.evaluate import evaluate
 from tests.helpers import eval_cfg as _cfg
 
 

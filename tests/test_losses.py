@@ -7,13 +7,8 @@ import math
 import torch
 
 from lmc_kornia.data import sample_pair
-from lmc_kornia.training.losses import (
-    balanced_bce,
-    geometric_loss,
-    geometric_loss_from_weights,
-    symmetric_epipolar_distance,
-    weighted_eight_point,
-)
+from lmc_kornia.training.losses import balanced_bce, geometric_loss, geometric_loss_from_weights
+from lmc_kornia.twoview.epipolar import symmetric_epipolar_distance, weighted_eight_point
 
 
 def test_balanced_bce_against_hand_computed_value():

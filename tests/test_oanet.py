@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lmc_kornia.data import OANetDataModule, OANetPairs, SyntheticConfig, sample_pair
-from lmc_kornia.training.losses import symmetric_epipolar_distance
+from lmc_kornia.twoview.epipolar import symmetric_epipolar_distance
 from lmc_kornia.twoview.geometry import essential_from_pose, point_to_line_distance
 from tests.helpers import run_steps, train_cfg
 
@@ -93,7 +93,7 @@ def test_errors_name_file_and_key(tmp_path):
 
 
 def test_evaluate_reads_the_oanet_test_dump(dumps, tmp_path):
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
     from tests.helpers import eval_cfg
 
     cfg = eval_cfg(

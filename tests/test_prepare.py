@@ -13,12 +13,12 @@ import h5py
 import numpy as np
 import pytest
 
+from lmc_kornia.cli.prepare import prepare
 from lmc_kornia.data import PreparedDataModule, PreparedPairs
-from lmc_kornia.data.build import Terminated, sigterm_raises
 from lmc_kornia.data.cache import open_cache, write_pair
 from lmc_kornia.data.detrac import read_detrac_xml
+from lmc_kornia.data.jobs import Terminated, sigterm_raises
 from lmc_kornia.data.oanet import OANetRawSource
-from lmc_kornia.prepare import prepare
 from tests.helpers import cache_contents as _contents
 from tests.helpers import prepare_cfg as _cfg
 from tests.helpers import run_steps, sigkill_driver

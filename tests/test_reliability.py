@@ -213,8 +213,8 @@ def _two_folders_with_equal_stems(data_dir, tmp_path):
 def test_pairs_with_equal_stems_in_two_folders_are_two_pairs(data_dir, tmp_path):
     import h5py
 
-    from lmc_kornia.evaluate import evaluate
-    from lmc_kornia.prepare import prepare
+    from lmc_kornia.cli.evaluate import evaluate
+    from lmc_kornia.cli.prepare import prepare
     from tests.helpers import eval_cfg, prepare_cfg
 
     pairs = _two_folders_with_equal_stems(data_dir, tmp_path)
@@ -244,7 +244,7 @@ def test_pairs_with_equal_stems_in_two_folders_are_two_pairs(data_dir, tmp_path)
 
 @pytest.mark.realdata
 def test_resuming_a_cache_with_other_settings_is_refused(data_dir, tmp_path):
-    from lmc_kornia.prepare import prepare
+    from lmc_kornia.cli.prepare import prepare
     from tests.helpers import prepare_cfg
 
     pairs = data_dir / "nerf_fox_a" / "pairs_with_gt.txt"
@@ -261,7 +261,7 @@ def test_resuming_a_cache_with_other_settings_is_refused(data_dir, tmp_path):
 
 
 def test_evaluate_checks_its_config_before_any_work(tmp_path):
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
     from tests.helpers import eval_cfg
 
     blocked = tmp_path / "file"
@@ -273,6 +273,9 @@ def test_evaluate_checks_its_config_before_any_work(tmp_path):
         (["pruners=[none,lmff]"], "unknown pruners"),
         (["+eval_experiment=robustness", "shard=0/2"], "does not shard"),
         (["shard=2/2"], "shard must be i/n"),
+        (["device=tpu9"], "device must be 'auto', 'cpu'"),
+        *([(["device=cuda"], "no CUDA device")] if not torch.cuda.is_available() else []),
+        (["+eval_experiment=ablations", f"sweep_dir={tmp_path / 'none'}"], "sweep_dir=.* is not a folder"),
     ):
         cfg = eval_cfg([f"output_dir={tmp_path / 'o'}", "progress=false", *overrides])
         with pytest.raises(ValueError, match=what):
@@ -285,7 +288,7 @@ def test_bare_evaluate_runs_and_empty_pairs_are_counted_apart(tmp_path):
     from tests.helpers import eval_cfg
 
     cfg = eval_cfg([f"output_dir={tmp_path}", "progress=false", "max_pairs=2", "plots=false"])
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
 
     out = evaluate(cfg)  # the defaults work as they are: synthetic pairs, none / lmf / lmcnet (pose-v2)
     assert set(out) == {"none", "lmf", "lmcnet"}
@@ -313,7 +316,7 @@ def test_evaluate_killed_mid_run_keeps_its_stage_cache_and_the_rerun_equals_a_fr
 
     import h5py
 
-    from lmc_kornia.evaluate import evaluate
+    from lmc_kornia.cli.evaluate import evaluate
     from tests.helpers import ROOT, eval_cfg, sigkill_driver
 
     folder = data_dir / "nerf_fox_a"
@@ -445,7 +448,7 @@ def copy_then_signal(self, *args, **kwargs):  # the signal right after the n-th 
     if done[0] == {n}:
         os.kill(os.getpid(), {sig})
 h5py.Group.copy = copy_then_signal
-from lmc_kornia.prepare import main
+from lmc_kornia.cli.prepare import main
 sys.argv = ["lmc_kornia.prepare", *sys.argv[1:]]
 main()
 """
@@ -480,7 +483,7 @@ def test_an_interrupted_merge_leaves_the_output_as_it_was_and_the_rerun_complete
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == (128 + signal.SIGTERM if sig == "SIGTERM" else -signal.SIGKILL), res.stderr
     assert out.read_bytes() == before  # untouched, readable
-    from lmc_kornia.prepare import prepare
+    from lmc_kornia.cli.prepare import prepare
     from tests.helpers import prepare_cfg
 
     counts = prepare(prepare_cfg(merge=f"[{a},{b}]", output=out))
@@ -492,8 +495,8 @@ def test_an_interrupted_merge_leaves_the_output_as_it_was_and_the_rerun_complete
 
 
 def test_merges_that_cannot_be_done_say_why(tmp_path):
+    from lmc_kornia.cli.prepare import prepare
     from lmc_kornia.data.cache import merge_caches, open_cache, write_pair
-    from lmc_kornia.prepare import prepare
     from tests.helpers import prepare_cfg
 
     a = _named_cache(tmp_path / "a.h5", "a")
@@ -565,7 +568,7 @@ def test_weights_with_nan_values_or_a_bad_config_are_refused_by_name(tmp_path):
 def test_training_settings_that_fail_late_are_refused_up_front(tmp_path):
     # R16: rerunning into a finished run's folder overwrote its last.ckpt; R18: val_check_interval=0
     # ended in a ZeroDivisionError, max_steps=0 wrote a refiner that never trained
-    from lmc_kornia.train import run
+    from lmc_kornia.cli.train import run
     from tests.helpers import TINY, train_cfg
 
     (tmp_path / "done" / "checkpoints").mkdir(parents=True)
@@ -655,9 +658,9 @@ def test_remaining_unchecked_settings_are_refused_by_name(tmp_path, caplog):
     # R17/R18: model.use_cr=maybe stored as a string, hloc_filter threshold=2 and evaluate
     # lmcnet_threshold=5 accepted, an empty cache's error without its file, init_from another
     # architecture with an INFO line only
+    from lmc_kornia.cli.hloc_filter import run as hloc_run
     from lmc_kornia.data import PreparedPairs
     from lmc_kornia.data.cache import open_cache
-    from lmc_kornia.hloc_filter import run as hloc_run
     from lmc_kornia.training.warm_start import init_from
     from lmc_kornia.twoview.pruners import LMCNetPruner
     from tests.helpers import CONF, compose
@@ -703,7 +706,7 @@ def test_a_write_that_fails_midway_leaves_the_previous_file(tmp_path, monkeypatc
 @pytest.mark.realdata
 def test_prepare_checks_every_image_of_a_pairs_file_before_any_work(tmp_path, data_dir):
     # R18: prepare aborted mid-run on a missing image instead of checking up front
-    from lmc_kornia.prepare import prepare
+    from lmc_kornia.cli.prepare import prepare
     from tests.helpers import prepare_cfg
 
     fox = data_dir / "nerf_fox_a"

@@ -10,6 +10,7 @@ import pytest
 import torch
 from kornia.geometry.epipolar import fundamental_from_essential, sampson_epipolar_distance
 
+from lmc_kornia.cli.prepare import prepare
 from lmc_kornia.data.colmap import (
     Camera,
     ColmapSource,
@@ -23,7 +24,6 @@ from lmc_kornia.data.mix import InlierMix
 from lmc_kornia.data.prepared import PreparedDataModule, PreparedPairs
 from lmc_kornia.data.scenes import PairSelection, Scene, ScenesSource, candidate_pairs, read_scene
 from lmc_kornia.data.stream import Draw
-from lmc_kornia.prepare import prepare
 from lmc_kornia.twoview.geometry import epipolar_labels, essential_from_pose
 from lmc_kornia.twoview.io import read_gray
 from tests.helpers import cache_contents as _contents
@@ -133,6 +133,65 @@ def test_colmap_covisibility_selects_the_pairs_that_share_points(data_dir, tmp_p
     pairs = candidate_pairs(loaded, src.selection)
     names = [model.images[i].name for i in ids]
     assert pairs == [(names[0], names[1])]
+
+
+def _random_model(seed=0) -> Model:
+    """Three camera models, five images with shared 3-D points (tracks), one image without any."""
+    rng = np.random.default_rng(seed)
+    cams = {
+        1: Camera("PINHOLE", 640, 480, np.array([500.0, 510.0, 320.5, 240.25])),
+        2: Camera("SIMPLE_RADIAL", 1024, 768, np.array([800.0, 512.0, 384.0, -0.05])),
+        3: Camera("OPENCV", 800, 600, np.array([700.0, 705.0, 400.0, 300.0, 0.01, -0.02, 1e-3, -2e-3])),
+    }
+    ims = {}
+    for i in range(1, 6):
+        q = rng.normal(size=4)
+        n = 0 if i == 4 else 40
+        ids = rng.choice(np.r_[np.arange(60), -np.ones(30, np.int64)], size=n, replace=False)
+        xys = rng.random((n, 2)) * 500
+        ims[i * 3] = Image(f"sub/img_{i}.jpg", 1 + i % 3, q / np.linalg.norm(q), rng.normal(size=3), xys, ids)
+    return Model(cams, ims)
+
+
+def test_radial_cameras_give_their_distortion_and_a_wrong_parameter_count_is_named():
+    # SIMPLE_RADIAL (COLMAP's default model) raised IndexError: the RADIAL entry was built too
+    K, d = Camera("SIMPLE_RADIAL", 100, 80, np.array([90.0, 50.0, 40.0, -0.1])).pinhole()
+    np.testing.assert_array_equal(d, [-0.1, 0, 0, 0])
+    assert K[0, 0] == K[1, 1] == 90.0 and (K[0, 2], K[1, 2]) == (50.0, 40.0)
+    _, d = Camera("RADIAL", 100, 80, np.array([90.0, 50.0, 40.0, -0.1, 0.02])).pinhole()
+    np.testing.assert_array_equal(d, [-0.1, 0.02, 0, 0])
+    _, d = Camera("FULL_OPENCV", 100, 80, np.arange(12.0)).pinhole()
+    np.testing.assert_array_equal(d, np.arange(4.0, 12.0))
+    with pytest.raises(ValueError, match="OPENCV has 8 parameters, got 4"):
+        Camera("OPENCV", 100, 80, np.ones(4)).pinhole()
+
+
+@pytest.mark.parametrize("binary", [True, False], ids=["bin", "txt"])
+def test_our_colmap_reader_reads_what_pycolmap_reads(binary, tmp_path):
+    # #27 item 10: read_model defers to pycolmap when installed; the reader written here (the
+    # fallback of a core install) must give the same model
+    pytest.importorskip("pycolmap")
+    model = _random_model()
+    folder = write_model(model, tmp_path / "sparse", binary=binary)
+    ours, theirs = read_model(folder, backend="python"), read_model(folder, backend="pycolmap")
+    observed = {int(i) for im in model.images.values() for i in im.point3D_ids if i >= 0}
+    assert ours.num_points3D == theirs.num_points3D == len(observed)
+    assert ours.cameras.keys() == theirs.cameras.keys() == model.cameras.keys()
+    for cid, c in ours.cameras.items():
+        t = theirs.cameras[cid]
+        assert (c.model, c.width, c.height) == (t.model, t.width, t.height)
+        np.testing.assert_allclose(c.params, t.params, rtol=1e-12)
+        for a, b in zip(c.pinhole(), t.pinhole(), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+    assert ours.images.keys() == theirs.images.keys() == model.images.keys()
+    for iid, im in ours.images.items():
+        t = theirs.images[iid]
+        assert (im.name, im.camera_id) == (t.name, t.camera_id)
+        np.testing.assert_allclose(im.T_cw(), t.T_cw(), atol=1e-12)
+        np.testing.assert_allclose(im.T_cw(), model.images[iid].T_cw(), atol=1e-12)
+        np.testing.assert_allclose(im.xys, t.xys, atol=1e-12)
+        np.testing.assert_array_equal(im.point3D_ids, t.point3D_ids)
+        np.testing.assert_array_equal(im.point3D_ids, model.images[iid].point3D_ids)
 
 
 def test_colmap_reader_rejects_fisheye_and_missing_models(tmp_path):

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from lmc_kornia import LMCRefiner
+from lmc_kornia.cli.train import run
 from lmc_kornia.data import SyntheticDataModule
-from lmc_kornia.train import run
 from lmc_kornia.training.module import LMCLightningModule, step_decay
 from tests.helpers import CONF, ROOT, TINY, TINY_FILES, quiet_trainer, tiny_cache, train_cfg
 
@@ -112,7 +112,7 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
 
 
 def test_training_pairs_carry_virtual_matches_only_when_the_geometric_loss_can_start(tmp_path):
-    from lmc_kornia.train import _virtual_only_if_used, geometric_loss_in_run
+    from lmc_kornia.cli.train import _virtual_only_if_used, geometric_loss_in_run
 
     def decide(*overrides: str) -> bool:
         cfg = train_cfg(list(overrides), tmp_path)
@@ -131,7 +131,7 @@ def test_training_pairs_carry_virtual_matches_only_when_the_geometric_loss_can_s
 
 
 def test_tune_threshold_picks_the_best_validation_f1():
-    from lmc_kornia.train import tune_threshold
+    from lmc_kornia.cli.train import tune_threshold
     from lmc_kornia.training.module import LMCLightningModule
 
     module = LMCLightningModule(model={"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4})
@@ -151,8 +151,8 @@ def test_tune_threshold_scores_pairs_as_the_evaluation_does():
     # one convention with lmc_kornia.evaluate: padding and unlabelled matches are ignored, and a
     # pair without inliers scores F1 = 1 when nothing is kept (0 before the two were unified)
 
+    from lmc_kornia.cli.train import tune_threshold
     from lmc_kornia.evaluation.metrics import prf
-    from lmc_kornia.train import tune_threshold
     from lmc_kornia.training.module import LMCLightningModule
 
     module = LMCLightningModule(model={"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4})
@@ -405,7 +405,7 @@ def test_sigterm_to_the_whole_process_group_with_workers_still_exits_143(tmp_pat
 
 
 def test_resuming_from_a_refiner_weight_says_to_use_init_from(tmp_path):
-    from lmc_kornia.train import check_resume_checkpoint
+    from lmc_kornia.cli.train import check_resume_checkpoint
 
     path = LMCRefiner(channels=8, clusters=4, num_blocks=1).save_pretrained(tmp_path / "lmc_refiner.pt")
     with pytest.raises(ValueError, match="init_from="):
@@ -444,7 +444,7 @@ def test_repository_conf_is_the_packaged_conf():
 
 
 def test_init_from_copies_matching_tensors_and_widens_the_geometry_embedding(tmp_path):
-    from lmc_kornia.train import init_from
+    from lmc_kornia.cli.train import init_from
     from lmc_kornia.training.module import LMCLightningModule
 
     conf = {"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4}

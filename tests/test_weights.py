@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
 from lmc_kornia import LMCRefiner
 from lmc_kornia.model.weights import known_weights, resolve_weight
-from lmc_kornia.model_cards import FIXED_PAIRS, fixed_pair_result, recorded
+from tests.helpers import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))  # the fixed-pair check is a developer script there
+from model_cards import FIXED_PAIRS, fixed_pair_result, recorded  # noqa: E402
 
 EXPECTED = {
     # name: (normalisation, LMCNet-F feature channels, training experiment)

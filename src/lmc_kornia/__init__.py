@@ -6,19 +6,13 @@ Fitting (:func:`laplacian_motion_fitting`); the ``train`` and ``eval`` extras ad
 command-line tools (``python -m lmc_kornia.train|evaluate|prepare|hloc_filter``).
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
+from lmc_kornia._version import __version__
 from lmc_kornia.graph import knn_graph, laplacian_eigs, spectral_smooth
 from lmc_kornia.lmf import LaplacianMotionFitting, laplacian_motion_fitting
 from lmc_kornia.matcher import LMCMatcher
 from lmc_kornia.model import LMCNet
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import tune_malloc
-
-try:
-    __version__ = version("lmc_kornia")
-except PackageNotFoundError:  # a source tree on sys.path without an install
-    __version__ = "0+unknown"
 
 __all__ = [
     "LMCMatcher",

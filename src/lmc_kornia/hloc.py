@@ -31,6 +31,7 @@ except ModuleNotFoundError as err:  # not a core dependency
 from lmc_kornia.files import atomic_path
 from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.runtime import resolve_device
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -98,6 +99,8 @@ def filter_matches(
     refiner: LMCRefiner,
     cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
     pseudo_focal: float = 1.0,
+    batch_size: int = 8,
+    device: str | torch.device | None = None,
 ) -> dict[str, int]:
     """Write ``output``: ``matches`` with LMCNet's rejections as ``-1`` for the listed pairs.
 
@@ -107,6 +110,9 @@ def filter_matches(
             LMCNet-F features).
         cameras: per-image ``(K, distortion)`` (:func:`read_cameras`); without them a
             ``K^{-1}`` weight gets a plausible K (focal ``pseudo_focal`` x the long side).
+        batch_size: pairs scored in one batched call of the refiner (the same verdicts as one by
+            one; fewer, larger calls are faster per pair).
+        device: where the refiner runs (``None``: CUDA when available, else the CPU).
 
     Returns:
         ``{"pairs", "missing", "kept", "rejected", "repeated"}`` counts (``repeated``: a pair
@@ -129,6 +135,9 @@ def filter_matches(
             raise ValueError(f"output must be a new file, not the input {name} file {path}")
     if not output.parent.is_dir():
         raise FileNotFoundError(f"the output's folder does not exist: {output.parent}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be an int >= 1 (pairs per refiner call), got {batch_size!r}")
+    refiner = refiner.to(resolve_device(device)).eval()
     pair_list = read_pairs(pairs)
     counts = {"pairs": 0, "missing": 0, "kept": 0, "rejected": 0, "repeated": 0}
     done: set[str] = set()
@@ -137,6 +146,7 @@ def filter_matches(
     with atomic_path(output) as tmp:
         shutil.copyfile(matches, tmp)
         with h5py.File(features, "r") as ff, h5py.File(tmp, "r+") as fm:
+            batch: list[_Pair] = []
             for n0, n1 in pair_list:
                 found = find_pair(fm, n0, n1)
                 if found is None:
@@ -148,12 +158,32 @@ def filter_matches(
                     continue
                 done.add(key)
                 a, b = (n1, n0) if reverse else (n0, n1)  # stored orientation: matches0 indexes a's keypoints
-                try:
-                    _filter_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal, counts)
-                except ValueError as err:
-                    msg = str(err)
-                    raise ValueError(msg if f"{n0} {n1}" in msg else f"pair {n0} {n1}: {msg}") from err
+                with _named(f"{n0} {n1}"):
+                    item = _read_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal)
+                counts["pairs"] += 1
+                if item is not None:
+                    batch.append(item)
+                if len(batch) == batch_size:
+                    _filter_batch(batch, refiner, counts)
+                    batch = []
+            if batch:
+                _filter_batch(batch, refiner, counts)
     return counts
+
+
+class _named:
+    """Prefixes a ValueError raised inside with the pair (unless the message names it already)."""
+
+    def __init__(self, pair: str) -> None:
+        self.pair = pair
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind: Any, err: Any, tb: Any) -> bool:
+        if isinstance(err, ValueError) and self.pair not in str(err):
+            raise ValueError(f"pair {self.pair}: {err}") from err
+        return False
 
 
 def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
@@ -162,7 +192,16 @@ def _read(group: h5py.Group, key: str, where: str) -> np.ndarray:
     return np.asarray(group[key])
 
 
-def _filter_pair(
+class _Pair:
+    """One stored pair's inputs to the refiner, and where its verdicts go."""
+
+    def __init__(
+        self, name: str, grp: h5py.Group, m: np.ndarray, scores: np.ndarray, valid: np.ndarray, data: dict
+    ) -> None:
+        self.name, self.grp, self.m, self.scores, self.valid, self.data = name, grp, m, scores, valid, data
+
+
+def _read_pair(
     grp: h5py.Group,
     ff: h5py.File,
     a: str,
@@ -171,9 +210,8 @@ def _filter_pair(
     refiner: LMCRefiner,
     cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None,
     pseudo_focal: float,
-    counts: dict[str, int],
-) -> None:
-    """Set the rejected matches of one stored pair to -1 (score 0) in place."""
+) -> _Pair | None:
+    """The refiner's inputs of one stored pair (checked), or None when it has no match."""
     for n in (a, b):
         if n not in ff:
             raise ValueError(f"features: no features of image {n!r} (pair {pair})")
@@ -186,18 +224,48 @@ def _filter_pair(
             f"{len(k1_all)} keypoints or -1, got shape {m.shape} in [{m.min(initial=0)}, {m.max(initial=0)}]"
         )
     valid = np.flatnonzero(m >= 0)
-    counts["pairs"] += 1
     if len(valid) == 0:
-        return
+        return None
     scores = _read(grp, "matching_scores0", f"matches of pair {pair}").astype(np.float64).copy()
     side = _side_inputs(refiner, ff[a], ff[b], valid, m[valid], scores[valid], pair)
-    kept = _score(refiner, k0_all[valid], k1_all[m[valid]], ff[a], ff[b], a, b, cameras, pseudo_focal, side)
-    m[valid[~kept]] = -1
-    scores[valid[~kept]] = 0.0
-    grp["matches0"][...] = m.astype(grp["matches0"].dtype)
-    grp["matching_scores0"][...] = scores.astype(grp["matching_scores0"].dtype)
-    counts["kept"] += int(kept.sum())
-    counts["rejected"] += int((~kept).sum())
+    data = _inputs(refiner, k0_all[valid], k1_all[m[valid]], ff[a], ff[b], a, b, cameras, pseudo_focal, side)
+    return _Pair(pair, grp, m, scores, valid, data)
+
+
+def _filter_batch(batch: list[_Pair], refiner: LMCRefiner, counts: dict[str, int]) -> None:
+    """Score the pairs of ``batch`` in one refiner call; set each one's rejected matches to -1
+    (score 0) in place. A refiner error is raised again naming the pair that caused it."""
+    try:
+        inliers = _batch_inliers(batch, refiner)
+    except ValueError:
+        for p in batch:  # find the culprit: the same error, for one pair, named
+            with _named(p.name):
+                _batch_inliers([p], refiner)
+        raise
+    sizes = [len(p.valid) for p in batch]
+    for p, kept in zip(batch, np.split(inliers, np.cumsum(sizes)[:-1]), strict=True):
+        p.m[p.valid[~kept]] = -1
+        p.scores[p.valid[~kept]] = 0.0
+        p.grp["matches0"][...] = p.m.astype(p.grp["matches0"].dtype)
+        p.grp["matching_scores0"][...] = p.scores.astype(p.grp["matching_scores0"].dtype)
+        counts["kept"] += int(kept.sum())
+        counts["rejected"] += int((~kept).sum())
+
+
+def _batch_inliers(batch: list[_Pair], refiner: LMCRefiner) -> np.ndarray:
+    """The refiner's verdicts on the matches of every pair of ``batch``, concatenated."""
+    dev = next(refiner.parameters()).device
+    data: dict[str, Any] = {}
+    for key in batch[0].data:
+        parts = [p.data[key] for p in batch]
+        if key in ("K0", "K1", "hw0", "hw1"):
+            data[key] = torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in parts]).to(dev)
+        else:
+            data[key] = torch.cat(parts).to(dev)
+    sizes = [len(p.valid) for p in batch]
+    data["batch_indexes"] = torch.repeat_interleave(torch.arange(len(batch)), torch.tensor(sizes)).to(dev)
+    with torch.no_grad():
+        return refiner(data)["inliers"].cpu().numpy()
 
 
 def _side_inputs(
@@ -225,7 +293,7 @@ def _side_inputs(
     raise ValueError(f"features of pair {pair}: this weight needs the descriptors for its side information")
 
 
-def _score(
+def _inputs(
     refiner: LMCRefiner,
     k0: np.ndarray,
     k1: np.ndarray,
@@ -236,8 +304,8 @@ def _score(
     cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None,
     pseudo_focal: float,
     side: dict[str, torch.Tensor] | None = None,
-) -> np.ndarray:
-    """The refiner's verdict on the matches ``(k0[i], k1[i])`` of images ``a``, ``b``."""
+) -> dict[str, Any]:
+    """The refiner's dict of the matches ``(k0[i], k1[i])`` of images ``a``, ``b`` (one pair)."""
     hw = [
         _read(g, "image_size", f"features of {n!r}").astype(np.float64)[::-1] for g, n in ((f0, a), (f1, b))
     ]
@@ -253,10 +321,10 @@ def _score(
             from lmc_kornia.twoview.geometry import centred_intrinsics
 
             K0, K1 = centred_intrinsics(hw[0], pseudo_focal), centred_intrinsics(hw[1], pseudo_focal)
-        data.update(K0=torch.from_numpy(K0), K1=torch.from_numpy(K1))
+        data.update(K0=K0, K1=K1)
     else:
         data.update(hw0=hw[0], hw1=hw[1])
     data.update(
         keypoints0=torch.from_numpy(k0).float(), keypoints1=torch.from_numpy(k1).float(), **(side or {})
     )
-    return refiner(data)["inliers"].numpy()
+    return data

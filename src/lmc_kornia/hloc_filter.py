@@ -1,58 +1,8 @@
-r"""``python -m lmc_kornia.hloc_filter`` (``lmc-hloc-filter``): LMCNet between hloc's matching and mapping.
+"""``python -m lmc_kornia.hloc_filter``: :mod:`lmc_kornia.cli.hloc_filter` under its documented name."""
 
-Reads hloc's ``features.h5``, ``matches.h5`` and a pairs list and writes a ``matches.h5`` of the
-same layout in which the matches LMCNet rejects are ``-1`` (:mod:`lmc_kornia.hloc`); pairs not in
-the list are copied untouched. Then point hloc's triangulation or localisation at ``output``.
-``cameras=`` (optional) gives per-image intrinsics in hloc's query-list format.
+from lmc_kornia.cli.hloc_filter import main
 
-Example::
-
-    python -m lmc_kornia.hloc_filter features=outputs/sfm/features.h5 matches=outputs/sfm/matches.h5 \
-        pairs=outputs/sfm/pairs.txt output=outputs/sfm/matches-lmc.h5 cameras=queries_with_intrinsics.txt
-"""
-
-from __future__ import annotations
-
-import json
-import logging
-
-import hydra
-from omegaconf import DictConfig
-
-from lmc_kornia.entry_points import user_errors
-from lmc_kornia.hloc import filter_matches, read_cameras
-from lmc_kornia.refiner import LMCRefiner
-from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
-
-log = logging.getLogger(__name__)
-
-
-def run(cfg: DictConfig) -> dict[str, int]:
-    """Check the config and filter; returns the counts."""
-    for key in ("features", "matches", "pairs", "output"):
-        if not cfg.get(key):
-            raise ValueError(f"hloc_filter needs {key}=<path> (features, matches, pairs, output)")
-    if cfg.threshold is not None and not 0.0 <= float(cfg.threshold) <= 1.0:
-        raise ValueError(f"threshold is on the inlier probability and must be in [0, 1], got {cfg.threshold}")
-    refiner = LMCRefiner.from_pretrained(cfg.checkpoint)
-    if cfg.threshold is not None:
-        refiner.threshold = float(cfg.threshold)
-    cameras = read_cameras(cfg.cameras) if cfg.cameras else None
-    counts = filter_matches(
-        cfg.features, cfg.matches, cfg.pairs, cfg.output, refiner, cameras, cfg.pseudo_focal
-    )
-    log.info("hloc_filter: %s", json.dumps(counts))
-    return counts
-
-
-@hydra.main(version_base="1.3", config_path="conf/hloc", config_name="hloc_filter")
-def main(cfg: DictConfig) -> None:
-    """Hydra entry point (console script ``lmc-hloc-filter``)."""
-    tune_malloc()
-    match_threads_to_cpus()
-    with user_errors("hloc_filter"):
-        print(json.dumps(run(cfg)))
-
+__all__ = ["main"]
 
 if __name__ == "__main__":
     main()

@@ -179,7 +179,7 @@ class LMCRefiner(nn.Module):
 
     def checkpoint_dict(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Our plain checkpoint: ``{"config", "state_dict", "meta"}`` with no pickled objects."""
-        from lmc_kornia import __version__
+        from lmc_kornia._version import __version__
 
         return {
             "config": {

@@ -1,4 +1,4 @@
-"""Process settings that make LMCNet faster on a CPU: glibc's malloc trimming (:func:`tune_malloc`).
+"""Process settings: glibc's malloc trimming (:func:`tune_malloc`), torch threads, the commands' device.
 
 PyTorch has no caching allocator on the CPU: every tensor is a ``malloc`` and every freed one a
 ``free``. glibc hands the free memory at the top of its heap back to the system as soon as more
@@ -21,6 +21,7 @@ import ctypes
 import logging
 import os
 import sys
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -114,3 +115,23 @@ def match_threads_to_cpus() -> int:
         torch.set_num_threads(n)
         log.debug("torch threads set to %d (the CPUs available to this process)", n)
     return torch.get_num_threads()
+
+
+def resolve_device(device: Any) -> Any:
+    """The ``device=`` of the commands as a ``torch.device``: ``None`` or ``"auto"``: CUDA when
+    available, else the CPU; else ``torch.device(device)``.
+
+    Raises:
+        ValueError: an unknown device name, or CUDA asked for where there is none.
+    """
+    import torch
+
+    if device is None or device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:<i>', got {device!r}") from err
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r}, but torch finds no CUDA device here (use device=cpu)")
+    return dev

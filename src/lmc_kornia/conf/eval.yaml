@@ -16,6 +16,7 @@ pruners: [none, lmf, lmcnet]
 checkpoint: pose-v2
 lmcnet_threshold: null    # null: the checkpoint's threshold
 pseudo_focal: 1.0         # K^{-1} models on pairs without intrinsics: K with focal this x the long side
+device: auto              # where lmcnet and adalam run: auto (CUDA when available, else cpu) | cpu | cuda | cuda:<i>
 matching:
   matcher: nn             # nn (the reference) | mnn | snn
   ratio: 0.8              # snn only
@@ -35,6 +36,8 @@ merge: null               # [dir or results.json, ...] of shard runs: one report
 visualize: 3              # match images for this many pairs (when the images are known)
 plots: true
 robustness: null          # +eval_experiment=robustness: the outlier study
+sweep_dir: null           # +eval_experiment=ablations: a training sweep's folder, every run scored (Table 5)
+ablations: null           # ... and the sets it is scored on
 progress: true
 output_dir: ${hydra:runtime.output_dir}
 
@@ -48,7 +51,8 @@ hydra:
       Input: pairs_file=<SuperGlue pairs file> image_dir=<images>, or data=<config> (its test split).
       Config groups: data (synthetic, mismatch, detrac, pairs, scenes, yfcc, sun3d),
       features (sift, kornia_sift, disk), estimator (ransac, usac_magsac, poselib),
-      eval_experiment (+eval_experiment=robustness: the outlier study).
+      eval_experiment (+eval_experiment=robustness: the outlier study; +eval_experiment=ablations
+      sweep_dir=<dir>: every run of a training sweep, e.g. +sweep=table5, as one table).
       Scale-out: shard=i/n scores one part of the pairs; merge=[dir,...] joins the parts.
 
       Examples:

@@ -20,7 +20,8 @@ threshold: 0.95
 tune_threshold: true
 # warm start from a weight (name or path): tensors of the same name and shape are copied
 init_from: null
-# resume from a Lightning checkpoint (e.g. outputs/.../checkpoints/last.ckpt)
+# resume from a Lightning checkpoint (e.g. outputs/.../checkpoints/last.ckpt); auto: the run
+# directory's own last.ckpt when there is one, nothing at all when the run finished (sweeps)
 ckpt_path: null
 # Laplacian Motion Fitting scored on the validation pairs as a reference line (null: off)
 lmf:

@@ -1,20 +1,39 @@
-"""Data for LMCNet: synthetic pairs (the default), OANet dumps, prepared caches, padded batching."""
+"""Data for LMCNet: synthetic pairs (the default), OANet dumps, prepared caches, padded batching.
 
-from lmc_kornia.data.collate import pad_collate
-from lmc_kornia.data.mismatch import MismatchDataModule, MismatchPairs
-from lmc_kornia.data.oanet import OANetDataModule, OANetPairs
-from lmc_kornia.data.prepared import PreparedDataModule, PreparedPairs
-from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticDataModule, sample_pair
+The names below load on first use (PEP 562), so that a reader of one format (``data.colmap``,
+``data.cache``, :func:`lmc_kornia.hloc.read_cameras`) does not import Lightning, which the
+DataModules need.
+"""
 
-__all__ = [
-    "MismatchDataModule",
-    "MismatchPairs",
-    "OANetDataModule",
-    "OANetPairs",
-    "PreparedDataModule",
-    "PreparedPairs",
-    "SyntheticConfig",
-    "SyntheticDataModule",
-    "pad_collate",
-    "sample_pair",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+#: public name -> the module of this package that defines it
+_EXPORTS = {
+    "MismatchDataModule": "mismatch",
+    "MismatchPairs": "mismatch",
+    "OANetDataModule": "oanet",
+    "OANetPairs": "oanet",
+    "PreparedDataModule": "prepared",
+    "PreparedPairs": "prepared",
+    "SyntheticConfig": "synthetic",
+    "SyntheticDataModule": "synthetic",
+    "pad_collate": "collate",
+    "sample_pair": "synthetic",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'lmc_kornia.data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"lmc_kornia.data.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])

@@ -7,9 +7,10 @@ interruption computes only what is missing. A cache remembers its settings (the 
 features', the eigenpairs') and refuses to be continued with others.
 
 Signals while it writes: Ctrl-C (SIGINT) raises ``KeyboardInterrupt`` and SIGTERM raises
-:class:`Terminated` in the main thread, so the HDF5 file is always closed consistently; a
-pair being written stays a partial group, dropped on the next open. SIGKILL between pairs loses
-nothing either; a SIGKILL during a write (milliseconds) can leave the file unreadable.
+:class:`~lmc_kornia.data.jobs.Terminated` in the main thread, so the HDF5 file is always closed
+consistently; a pair being written stays a partial group, dropped on the next open. SIGKILL
+between pairs loses nothing either; a SIGKILL during a write (milliseconds) can leave the file
+unreadable.
 
 Scale-out: ``shard=(i, n)`` computes every n-th job from the i-th (the same partition in every
 run, so a SLURM array or n machines each write their own cache), and
@@ -22,8 +23,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
-import signal
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.data.cache import done_names, open_cache, write_pair, write_rejected
+from lmc_kornia.data.jobs import raise_if_terminated, sigterm_raises
 from lmc_kornia.twoview.geometry import normalize_matches
 
 log = logging.getLogger(__name__)
@@ -64,50 +64,6 @@ class Source(Protocol):
         ...
 
 
-class Terminated(BaseException):
-    """Raised in the main thread by SIGTERM while :func:`build_cache` writes its cache.
-
-    A ``BaseException``, as ``KeyboardInterrupt``: library code that catches ``Exception``
-    must not swallow it.
-    """
-
-
-# set by the SIGTERM handler: checked after every pair, should the exception have been lost
-# (raised inside a finaliser, e.g. of an h5py object being collected, Python only prints it)
-_TERMINATED = threading.Event()
-
-
-@contextlib.contextmanager
-def sigterm_raises() -> Iterator[None]:
-    """SIGTERM (``kill``, ``timeout``, a scheduler's preemption) raised as :class:`Terminated`.
-
-    Python's default action on SIGTERM ends the process at once, in the middle of an HDF5 write
-    if it comes during one, and an HDF5 file appended in place can then be left unreadable. As an
-    exception it unwinds like Ctrl-C. A second SIGTERM during that unwinding is ignored. Only in
-    the main thread (the only one that can set signal handlers).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        _TERMINATED.set()
-        raise Terminated(f"terminated by signal {signum}")
-
-    _TERMINATED.clear()
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _raise_if_terminated() -> None:
-    if _TERMINATED.is_set():
-        raise Terminated("terminated by SIGTERM")
-
-
 def eigenpairs_for(
     data: dict[str, np.ndarray], eig: dict[str, Any], normalization: str
 ) -> dict[str, np.ndarray]:
@@ -129,40 +85,6 @@ def _run_job(args: tuple[Source, dict[str, Any], dict[str, Any], dict[str, Any] 
     if eig:
         out = [(n, {**d, **eigenpairs_for(d, eig, source.normalization)} if d else d, w) for n, d, w in out]
     return out
-
-
-def parse_shard(shard: str | None) -> tuple[int, int] | None:
-    """``"i/n"`` → ``(i, n)``, the ``shard=`` of ``prepare`` and ``evaluate`` (None stays None).
-
-    Raises:
-        ValueError: not two integers ``i/n`` with ``0 <= i < n``.
-
-    Example:
-        >>> parse_shard("1/4")
-        (1, 4)
-    """
-    if shard is None:
-        return None
-    try:
-        i, n = (int(v) for v in str(shard).split("/"))
-    except ValueError as err:
-        raise ValueError(f"shard must be i/n (e.g. 0/4), got {shard!r}") from err
-    if not 0 <= i < n:
-        raise ValueError(f"shard must be i/n with 0 <= i < n, got {shard!r}")
-    return i, n
-
-
-def partition_gaps(indices: list[int], n: int) -> tuple[list[int], list[int]]:
-    """The shards of ``0..n-1`` missing from ``indices`` and those given twice (both sorted):
-    what a merge of ``shard=i/n`` runs (``prepare``'s caches, ``evaluate``'s results) checks.
-
-    Example:
-        >>> partition_gaps([0, 2, 2], 4)
-        ([1, 3], [2])
-    """
-    missing = sorted(set(range(n)) - set(indices))
-    twice = sorted({i for i in indices if indices.count(i) > 1})
-    return missing, twice
 
 
 def build_cache(
@@ -241,9 +163,9 @@ def build_cache(
                         written += 1
                     done.add(name)
                     bar.update()
-                    _raise_if_terminated()
+                    raise_if_terminated()
         bar.close()
-        _raise_if_terminated()  # a SIGTERM after the last pair whose exception a finaliser swallowed
+        raise_if_terminated()  # a SIGTERM after the last pair whose exception a finaliser swallowed
     log.info(
         "prepared %s: %d pairs written, %d rejected, %d already there", output, written, rejected, skipped
     )

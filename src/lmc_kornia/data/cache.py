@@ -243,7 +243,7 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
     Returns:
         ``{"pairs": ..., "rejected": ...}`` counts added to ``output``.
     """
-    from lmc_kornia.data.build import sigterm_raises
+    from lmc_kornia.data.jobs import sigterm_raises
 
     if not inputs:
         raise ValueError("merge needs at least one input cache")
@@ -291,7 +291,7 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
 
 def _check_shards(inputs: list[str | Path], shards: list[Any]) -> None:
     """Refuse shards of ``prepare shard=i/n`` that are not the whole partition (each once)."""
-    from lmc_kornia.data.build import parse_shard, partition_gaps
+    from lmc_kornia.data.jobs import parse_shard, partition_gaps
 
     given = [parse_shard(s) for s in shards if s is not None]
     if not given:

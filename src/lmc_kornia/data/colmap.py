@@ -65,13 +65,23 @@ class Camera:
         """
         p = np.asarray(self.params, dtype=np.float64)
         m = self.model
+        want = {
+            "SIMPLE_PINHOLE": 3,
+            "SIMPLE_RADIAL": 4,
+            "RADIAL": 5,
+            "PINHOLE": 4,
+            "OPENCV": 8,
+            "FULL_OPENCV": 12,
+        }
+        if m in want and len(p) != want[m]:
+            raise ValueError(f"COLMAP camera model {m} has {want[m]} parameters, got {len(p)}")
         if m in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
             f, cx, cy = p[:3]
             fx = fy = f
-            dist = {"SIMPLE_PINHOLE": [], "SIMPLE_RADIAL": [p[3], 0, 0, 0], "RADIAL": [p[3], p[4], 0, 0]}[m]
+            dist = [] if m == "SIMPLE_PINHOLE" else [p[3], p[4] if m == "RADIAL" else 0.0, 0.0, 0.0]
         elif m in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
             fx, fy, cx, cy = p[:4]
-            dist = {"PINHOLE": [], "OPENCV": list(p[4:8]), "FULL_OPENCV": list(p[4:12])}[m]
+            dist = list(p[4:])  # OPENCV: k1 k2 p1 p2; FULL_OPENCV: k1 k2 p1 p2 k3 k4 k5 k6 (OpenCV's order)
         else:
             raise ValueError(
                 f"COLMAP camera model {m} is not supported: undistort the images first "
@@ -253,10 +263,23 @@ def read_model(folder: str | Path, backend: str = "auto") -> Model:
         raise ValueError(f"{folder}: malformed COLMAP model ({err})") from err
 
 
+def _tracks(model: Model) -> dict[int, list[tuple[int, int]]]:
+    """Every 3-D point id the images observe, with its track ``[(image_id, point2D_idx), ...]``."""
+    tracks: dict[int, list[tuple[int, int]]] = {}
+    for iid, im in model.images.items():
+        for j, pid in enumerate(np.asarray(im.point3D_ids, dtype=np.int64)):
+            if pid >= 0:
+                tracks.setdefault(int(pid), []).append((iid, j))
+    return dict(sorted(tracks.items()))
+
+
 def write_model(model: Model, folder: str | Path, binary: bool = True) -> Path:
-    """Write ``model`` as a COLMAP model (``points3D`` written empty: tracks are not kept)."""
+    """Write ``model`` as a COLMAP model. ``points3D`` holds every point the images observe with
+    its track (position, colour and error zero: the model does not keep them), so that COLMAP and
+    pycolmap read the same covisibility."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    tracks = _tracks(model)
     if binary:
         with open(folder / "cameras.bin", "wb") as f:
             f.write(struct.pack("<Q", len(model.cameras)))
@@ -272,7 +295,11 @@ def write_model(model: Model, folder: str | Path, binary: bool = True) -> Path:
                 for (x, y), pid in zip(im.xys, im.point3D_ids, strict=True):
                     f.write(struct.pack("<ddq", x, y, int(pid)))
         with open(folder / "points3D.bin", "wb") as f:
-            f.write(struct.pack("<Q", 0))
+            f.write(struct.pack("<Q", len(tracks)))
+            for pid, track in tracks.items():
+                f.write(struct.pack("<QdddBBBdQ", pid, 0.0, 0.0, 0.0, 0, 0, 0, 0.0, len(track)))
+                for iid, j in track:
+                    f.write(struct.pack("<ii", iid, j))
     else:
         lines = [
             f"{cid} {c.model} {c.width} {c.height} " + " ".join(f"{v:.17g}" for v in c.params)
@@ -295,7 +322,14 @@ def write_model(model: Model, folder: str | Path, binary: bool = True) -> Path:
                 )
             )
         (folder / "images.txt").write_text("\n".join(out) + "\n")
-        (folder / "points3D.txt").write_text("# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
+        pts = [
+            f"{pid} 0 0 0 0 0 0 0 " + " ".join(f"{iid} {j}" for iid, j in track)
+            for pid, track in tracks.items()
+        ]
+        (folder / "points3D.txt").write_text(
+            "# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+            + "".join(f"{x}\n" for x in pts)
+        )
     return folder
 
 

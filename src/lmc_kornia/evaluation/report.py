@@ -1,7 +1,7 @@
 """Scoring pruners on records, and reporting it: per-pair rows, summaries, tables, JSON, figures.
 
 :func:`score_pruners` runs every pruner on every record and scores its kept matches: the kept
-count, precision/recall/F1 against the labels (:func:`~lmc_kornia.evaluation.metrics.prf`; a
+count, precision/recall/F1 against the labels (:func:`~lmc_kornia.twoview.metrics.prf`; a
 0-match pair is counted apart, not scored), and for pairs with a pose the pose error of a
 robust estimate on the kept matches (:class:`~lmc_kornia.twoview.estimators.PairPose`; a failed
 estimate is an infinite error). :func:`summarize` averages the rows and turns the pose errors
@@ -20,10 +20,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lmc_kornia.data.build import partition_gaps
-from lmc_kornia.evaluation.metrics import pose_auc, pose_error_deg, pose_map, prf
+from lmc_kornia.data.jobs import partition_gaps
 from lmc_kornia.files import atomic_path
+from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import PairPose, calibrated
+from lmc_kornia.twoview.metrics import pose_auc, pose_map, prf
 from lmc_kornia.twoview.pruners import Pruner, Record
 
 

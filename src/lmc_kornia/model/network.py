@@ -357,4 +357,4 @@ class LMCNet(nn.Module):
         """
         from lmc_kornia.model.official import load_official
 
-        return load_official(path, map_location, source, **conf)
+        return load_official(cls, path, map_location, source, **conf)

@@ -16,7 +16,6 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from lmc_kornia.model.network import LMCNet
 from lmc_kornia.model.weights import load_checkpoint_file
 
 _OFFICIAL_KEY_MAP: list[tuple[str, str]] = [
@@ -64,12 +63,14 @@ def official_to_ours(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
 
 
 def load_official(
+    net_class: type[torch.nn.Module],
     path: str | Path | Mapping[str, Any],
     map_location: str | torch.device = "cpu",
     source: str | None = None,
     **conf: Any,
-) -> LMCNet:
-    """An :class:`LMCNet` from the authors' layout (see :meth:`LMCNet.from_official_checkpoint`)."""
+) -> Any:
+    """A ``net_class`` (:class:`~lmc_kornia.model.LMCNet`) from the authors' layout (see
+    :meth:`LMCNet.from_official_checkpoint`, which passes its class: this module imports no network)."""
     if isinstance(path, Mapping):
         ckpt, name = path, source or "<dict>"
     else:
@@ -86,7 +87,7 @@ def load_official(
         "num_blocks": len({k.split(".")[1] for k in sd if k.startswith("blocks.")}),
         "channels": int(sd["geom_embed.weight"].shape[0]),
     }
-    net = LMCNet(**{**inferred, **conf})
+    net = net_class(**{**inferred, **conf})
     own = net.state_dict()
     missing = sorted(set(own) - set(sd))
     unexpected = sorted(set(sd) - set(own))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -165,6 +166,9 @@ class RunSettings(L.Callback):
     changed key is logged as a warning and kept in :attr:`changes`, which ``train`` records in
     the refiner's meta (``resumed_with_changes``).
 
+    It also keeps the training time of all legs together (:meth:`train_seconds`), which the
+    ablation table divides by the steps.
+
     Args:
         settings: the run's settings (plain values); keys that may differ between the legs of
             one run (``ckpt_path``) are left out by the caller.
@@ -173,11 +177,25 @@ class RunSettings(L.Callback):
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
         self.changes: dict[str, list[Any]] = {}
+        self._earlier_s = 0.0  # training seconds of the legs before this one
+        self._t0: float | None = None
+
+    def train_seconds(self) -> float:
+        """Seconds spent in ``fit``'s training loop (validations included), over every leg."""
+        running = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
+        return self._earlier_s + running
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._t0 = time.perf_counter()
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._earlier_s, self._t0 = self.train_seconds(), None
 
     def state_dict(self) -> dict[str, Any]:
-        return {"settings": self.settings}
+        return {"settings": self.settings, "train_s": self.train_seconds()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._earlier_s = float(state_dict.get("train_s", 0.0))
         old = _flat(state_dict.get("settings") or {})
         new = _flat(self.settings)
         self.changes = {

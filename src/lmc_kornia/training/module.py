@@ -18,12 +18,13 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from lmc_kornia.evaluation.metrics import PairF1, PoseAUC, pose_from_weights
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
 from lmc_kornia.model.side import side_tensor
 from lmc_kornia.training.losses import balanced_bce, geometric_loss
+from lmc_kornia.twoview.epipolar import pose_from_weights
+from lmc_kornia.twoview.metrics import PairF1, PoseAUC
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +207,7 @@ class LMCLightningModule(L.LightningModule):
 
         ``{stage}/f1``, ``precision``, ``recall``: mean per-pair values at the model's threshold;
         ``{stage}/f1_best`` and ``threshold_best``: at the grid threshold with the best mean F1
-        (what :func:`lmc_kornia.train.tune_threshold` picks); pose AUC/mAP of the weighted
+        (what :func:`lmc_kornia.training.thresholds.tune_threshold` picks); pose AUC/mAP of the weighted
         8-point estimate; the same with an ``lmf_`` prefix for Laplacian Motion Fitting.
         """
         out: dict[str, float] = {}

@@ -1,7 +1,7 @@
 """The inlier threshold of a trained model, chosen on the validation pairs.
 
 :func:`tune_threshold` picks the threshold on ``sigmoid(logit)`` with the best mean per-pair F1
-(:class:`~lmc_kornia.evaluation.metrics.PairF1`: the evaluation's convention), the value a
+(:class:`~lmc_kornia.twoview.metrics.PairF1`: the evaluation's convention), the value a
 shipped weight records and :class:`~lmc_kornia.LMCRefiner` uses by default.
 """
 
@@ -11,8 +11,8 @@ from typing import Any
 
 import torch
 
-from lmc_kornia.evaluation.metrics import PairF1
 from lmc_kornia.training.module import THRESHOLD_GRID, LMCLightningModule
+from lmc_kornia.twoview.metrics import PairF1
 
 
 def tune_threshold(
@@ -21,8 +21,8 @@ def tune_threshold(
     """The inlier threshold on ``sigmoid(logit)`` with the best mean per-pair F1 on ``loader``
     (the validation pairs: model selection, never the test pairs). Returns it and F1 per threshold.
 
-    F1 as :func:`lmc_kornia.evaluation.metrics.prf` (the evaluation's convention, through
-    :class:`~lmc_kornia.evaluation.metrics.PairF1`): unlabelled matches are ignored, and a pair without
+    F1 as :func:`lmc_kornia.twoview.metrics.prf` (the evaluation's convention, through
+    :class:`~lmc_kornia.twoview.metrics.PairF1`): unlabelled matches are ignored, and a pair without
     inliers scores 1 when nothing is kept.
     """
     module.eval()

@@ -25,6 +25,7 @@ import torch
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.runtime import resolve_device
 from lmc_kornia.twoview.estimators import PairPose
 from lmc_kornia.twoview.geometry import centred_intrinsics, normalize_matches
 
@@ -154,8 +155,9 @@ class AdaLAM(Pruner):
     name = "adalam"
     uses = ("pixels", "hw0", "hw1", "ratio", "mutual", "angle0", "angle1", "size0", "size1")
 
-    def __init__(self, config: dict[str, Any] | None = None) -> None:
+    def __init__(self, config: dict[str, Any] | None = None, device: Any = "cpu") -> None:
         self.config = dict(config or {})
+        self.device = resolve_device(device)
 
     @staticmethod
     def _pixels(rec: Record) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -179,7 +181,7 @@ class AdaLAM(Pruner):
             return np.zeros(n, bool)
         px, hw0, hw1 = self._pixels(rec)
         conf: dict[str, Any] = dict(get_adalam_default_config())
-        conf["device"] = torch.device("cpu")
+        conf["device"] = self.device
         has_ori = all(k in rec for k in ("angle0", "angle1", "size0", "size1"))
         if not has_ori:
             conf["orientation_difference_threshold"] = None
@@ -211,7 +213,7 @@ class AdaLAM(Pruner):
         )
         kept = np.zeros(n, bool)
         idx = out[0] if isinstance(out, tuple) else out
-        kept[idx[:, 0].numpy()] = True
+        kept[idx[:, 0].cpu().numpy()] = True
         return kept
 
 
@@ -263,13 +265,18 @@ class LMCNetPruner(Pruner):
     name = "lmcnet"
 
     def __init__(
-        self, checkpoint: str, threshold: float | None = None, pseudo_focal: float | None = 1.0
+        self,
+        checkpoint: str,
+        threshold: float | None = None,
+        pseudo_focal: float | None = 1.0,
+        device: Any = "cpu",
     ) -> None:
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
             raise ValueError(
                 f"lmcnet_threshold is on the inlier probability and must be in [0, 1], got {threshold}"
             )
-        self.refiner = LMCRefiner.from_pretrained(checkpoint).eval()
+        self.device = resolve_device(device)
+        self.refiner = LMCRefiner.from_pretrained(checkpoint).eval().to(self.device)
         self.pseudo_focal = pseudo_focal
         self.threshold = self.refiner.threshold if threshold is None else threshold
         self.warned = False
@@ -306,19 +313,22 @@ class LMCNetPruner(Pruner):
         return rec["xs"]
 
     def __call__(self, rec: Record) -> np.ndarray:
-        xs = torch.from_numpy(self.inputs(rec)).float()[None]
+        dev = self.device
+        xs = torch.from_numpy(self.inputs(rec)).float()[None].to(dev)
         if xs.shape[1] == 0:
             return np.zeros(0, bool)
         feats: dict[str, torch.Tensor] = {}
         if self.refiner.net.conf.get("image_feats_dim"):
-            feats = {k: torch.from_numpy(rec[k]).float()[None] for k in ("image_feats", "geom_feats")}
+            feats = {k: torch.from_numpy(rec[k]).float()[None].to(dev) for k in ("image_feats", "geom_feats")}
         given = {
-            k: torch.from_numpy(np.asarray(rec[k], dtype=np.float32))[None] for k in SIDE_CHANNELS if k in rec
+            k: torch.from_numpy(np.asarray(rec[k], dtype=np.float32))[None].to(dev)
+            for k in SIDE_CHANNELS
+            if k in rec
         }
         side = side_tensor(self.refiner.net.conf["side_info"], given, xs)
         with torch.no_grad():
             logits = self.refiner.net(xs, **feats, side=side)
-        return (self.refiner.probabilities(logits) > self.threshold)[0].numpy()
+        return (self.refiner.probabilities(logits) > self.threshold)[0].cpu().numpy()
 
 
 #: the pruners by their ``pruners=[...]`` names

@@ -14,6 +14,8 @@ cameras: null             # optional: per-image intrinsics, 'name MODEL W H para
 checkpoint: pose-v2       # a coordinates-only weight (name or path)
 threshold: null           # null: the weight's
 pseudo_focal: 1.0         # K^{-1} weights without cameras: focal this x the long side
+batch_size: 8             # pairs per batched refiner call (the same verdicts as one by one, faster per pair)
+device: auto              # auto: CUDA when available, else cpu | cpu | cuda | cuda:<i>
 
 hydra:
   run:

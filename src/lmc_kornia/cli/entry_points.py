@@ -44,7 +44,7 @@ def _run(command: str) -> Callable[[], None]:
                 file=sys.stderr,
             )
             sys.exit(2)
-        importlib.import_module(f"lmc_kornia.{command}").main()
+        importlib.import_module(f"lmc_kornia.cli.{command}").main()
 
     main.__doc__ = f"Console script of ``python -m lmc_kornia.{command}``."
     return main

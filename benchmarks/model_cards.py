@@ -4,7 +4,7 @@
 fixed real pair of ``../shared/data``: OpenCV SIFT 2000 + plain nearest neighbour
 (:mod:`lmc_kornia.twoview.matching`), the named weight through :class:`lmc_kornia.LMCRefiner`, and for the
 pose pair OpenCV RANSAC on the kept matches. The numbers recorded in ``weights/fixed_pairs.json``
-(by ``python -m lmc_kornia.model_cards --data ../shared/data --write``) are compared by the test
+(by ``python benchmarks/model_cards.py --data ../shared/data --write``) are compared by the test
 suite, so a silent change of weights or preprocessing is caught.
 """
 
@@ -20,12 +20,13 @@ import numpy as np
 import torch
 
 from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
-from lmc_kornia.evaluation.metrics import pose_error_deg, prf
 from lmc_kornia.refiner import LMCRefiner
+from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import OpenCVEstimator
 from lmc_kornia.twoview.geometry import epipolar_labels, normalize_matches
 from lmc_kornia.twoview.io import read_gray, read_pairs_file
 from lmc_kornia.twoview.matching import detect_and_match
+from lmc_kornia.twoview.metrics import prf
 
 #: weight -> the fixed pair it is checked on
 FIXED_PAIRS = {
@@ -117,7 +118,9 @@ def main() -> None:
     res = {w: fixed_pair_result(w, args.data) for w in FIXED_PAIRS}
     print(json.dumps(res, indent=2))
     if args.write:
-        path = Path(__file__).parent / "weights" / "fixed_pairs.json"
+        path = (
+            Path(str(resources.files("lmc_kornia"))) / "weights" / "fixed_pairs.json"
+        )  # the source tree (editable install)
         path.write_text(json.dumps(res, indent=2) + "\n")
 
 

@@ -1,0 +1,374 @@
+"""``python -m lmc_kornia.evaluate`` (or ``lmc-eval``): every pruner on the same matches.
+
+A thin command: it composes ``conf/eval.yaml``, builds the library objects and calls them.
+Stages:
+
+1. **input**: ``pairs_file=`` a SuperGlue pairs file and ``image_dir=`` its images (features and
+   matches computed here, :func:`lmc_kornia.evaluation.records.pairs_file_records`), or
+   ``data=<config>``: the test split of a data config (``synthetic``, ``mismatch`` (the
+   mismatch-removal benchmark with per-match labels), ``detrac``/``pairs``/``scenes`` (caches of
+   ``python -m lmc_kornia.prepare``), ``yfcc``/``sun3d`` (OANet dumps)).
+2. **features** (``features=sift|kornia_sift|disk``) and **matching** (``matching.matcher=nn``
+   as the reference, ``mnn``, ``snn``), for ``pairs_file`` only; both cached in HDF5 under
+   ``cache_dir`` (:class:`~lmc_kornia.evaluation.stage_cache.StageCache`), so a second run (a new
+   pruner, another estimator) reuses them; ``results.json`` reports what was computed and read.
+3. **pruners** (``pruners=[none,ratio,lmf,lmcnet]``, :mod:`lmc_kornia.twoview.pruners`): ``none``,
+   ``oracle``, ``ratio`` (``ratio.threshold``), ``mutual``, ``gms`` (OpenCV contrib), ``adalam``,
+   ``ransac_only``, ``lmf`` and ``lmcnet`` (``checkpoint=`` a weight name or a path).
+4. **estimator** (``estimator=ransac|usac_magsac|poselib``, pairs with a pose,
+   :mod:`lmc_kornia.twoview.estimators`) with the reference's presets ``estimator.preset=sun3d``
+   (1e-3 in normalised coordinates, confidence 0.99) or ``yfcc`` (1 px at a 1600 px long side,
+   0.99999).
+5. **metrics** (:mod:`lmc_kornia.evaluation.report`): pose AUC@5/10/20 of max(R, t) error (exact
+   integral, t sign removed), OANet's ``map@5/10/20``, precision/recall/F1 of the kept matches
+   (pose data: mean point-to-epipolar-line distance < ``label_threshold_px``; benchmark labels
+   where given; label 0 ignored; 0-match pairs counted apart), kept count, time per pair.
+
+Scale-out: ``shard=i/n`` scores every n-th pair from the i-th (features and matches only for
+those; a SLURM array or several machines run ``0/n ... n-1/n``), ``merge=[dir, ...]`` joins
+their ``results.json`` into the report one run would write (same per-pair rows, same summary).
+
+Outputs in ``output_dir``: ``results.json`` (per pruner every metric and the per-pair values; a
+pose error of ``null`` is a failed estimate, counted as an infinite error), ``results.md`` (the
+table, also printed), ``pose_accuracy.png``, ``matches/<pair>_<pruner>.png`` for ``visualize``
+pairs, and with ``+eval_experiment=robustness`` the outlier study (``robustness.json``/``.png``).
+
+Examples::
+
+    python -m lmc_kornia.evaluate pairs_file=pairs_with_gt.txt image_dir=. \
+        "pruners=[none,ratio,adalam,ransac_only,lmf,lmcnet]" checkpoint=pose-v2
+    python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift "pruners=[none,oracle,lmf,adalam]"
+    python -m lmc_kornia.evaluate +eval_experiment=robustness checkpoint=outputs/train/<run>/lmc_refiner.pt
+    python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift shard=0/2 output_dir=part0
+    python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift shard=1/2 output_dir=part1
+    python -m lmc_kornia.evaluate "merge=[part0,part1]" output_dir=all
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from pathlib import Path
+from typing import Any
+
+import hydra
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from lmc_kornia.cli.entry_points import user_errors
+from lmc_kornia.data.jobs import parse_shard
+from lmc_kornia.evaluation.records import dataset_records, pairs_file_records
+from lmc_kornia.evaluation.report import (
+    finite_json,
+    json_default,
+    markdown_table,
+    merge_shard_results,
+    plot_pose_accuracy,
+    score_pruners,
+    summarize,
+)
+from lmc_kornia.evaluation.robustness import robustness
+from lmc_kornia.evaluation.stage_cache import StageCache
+from lmc_kornia.files import write_text_atomic
+from lmc_kornia.runtime import match_threads_to_cpus, resolve_device, tune_malloc
+from lmc_kornia.twoview.drawing import draw_matches
+from lmc_kornia.twoview.estimators import PairPose, make_estimator
+from lmc_kornia.twoview.pruners import (
+    GMS,
+    LMF,
+    PRUNERS,
+    AdaLAM,
+    LMCNetPruner,
+    Pruner,
+    RansacOnly,
+    RatioTest,
+    Record,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+def build_pose(cfg: DictConfig) -> PairPose:
+    """The robust estimator of ``cfg.estimator`` with its threshold preset."""
+    est = cfg.estimator
+    return PairPose(
+        make_estimator(est.method, max_iters=est.max_iters, seed=est.seed),
+        est.preset,
+        est.threshold,
+        est.confidence,
+        est.yfcc_threshold_px,
+    )
+
+
+def build_pruners(cfg: DictConfig, pose: PairPose) -> dict[str, Pruner]:
+    """The pruners of ``cfg.pruners`` (checked up front: an unknown name lists the known ones)."""
+    unknown = [p for p in cfg.pruners if p not in PRUNERS]
+    if unknown:
+        raise ValueError(f"unknown pruners {unknown}; known: {list(PRUNERS)}")
+    out: dict[str, Pruner] = {}
+    for name in cfg.pruners:
+        if name == "lmcnet":
+            if not cfg.checkpoint:
+                raise ValueError(
+                    "pruner 'lmcnet' needs checkpoint=<name or path> (e.g. pose-v2 or a run's lmc_refiner.pt)"
+                )
+            out[name] = LMCNetPruner(cfg.checkpoint, cfg.lmcnet_threshold, cfg.pseudo_focal, cfg.device)
+        elif name == "ratio":
+            out[name] = RatioTest(cfg.ratio.threshold)
+        elif name == "adalam":
+            out[name] = AdaLAM(_plain(cfg.adalam), cfg.device)
+        elif name == "ransac_only":
+            out[name] = RansacOnly(pose, cfg.estimator.f_threshold_px)
+        elif name == "lmf":
+            out[name] = LMF(**_plain(cfg.lmf))
+        elif name == "gms":
+            out[name] = GMS()
+        else:
+            out[name] = PRUNERS[name]()
+    return out
+
+
+def dataset_name(cfg: DictConfig) -> str:
+    """A name for the evaluated pairs: ``name``, else the pairs file's folder or the data module's class."""
+    if cfg.name:
+        return str(cfg.name)
+    if cfg.pairs_file:
+        return Path(cfg.pairs_file).resolve().parent.name
+    return str(cfg.data._target_).rsplit(".", 1)[-1]
+
+
+def load_records(cfg: DictConfig) -> tuple[list[Record], dict[str, Any]]:
+    """The pairs of ``cfg.pairs_file`` or of ``cfg.data``'s test split as records, and the stage
+    statistics."""
+    if cfg.pairs_file:
+        cache = StageCache(cfg.cache_dir, _plain(cfg.features), _plain(cfg.matching))
+        records = pairs_file_records(
+            cfg.pairs_file,
+            cfg.image_dir,
+            cache,
+            cfg.label_threshold_px,
+            cfg.max_pairs,
+            cfg.progress,
+            parse_shard(cfg.shard),
+        )
+        n = max(len(records), 1)
+        stages = {
+            **cache.stats,
+            "features_ms_per_pair": cache.time_ms["features"] / n,
+            "matching_ms_per_pair": cache.time_ms["matches"] / n,
+            "cache": [str(cache.feat_path), str(cache.match_path)],
+        }
+        return records, stages
+    dm = instantiate(cfg.data, _convert_="all")
+    ds = dm.dataset("test") if hasattr(dm, "dataset") else dm.test_dataloader().dataset
+    norm = getattr(dm, "normalization", "intrinsics")
+    shard = parse_shard(cfg.shard)
+    records = dataset_records(ds, norm, dataset_name(cfg), cfg.max_pairs, cfg.progress, shard)
+    return records, {}
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Every setting checked before any work: features and matches take minutes, and an estimator
+    name or an output folder found wrong only afterwards costs them again.
+
+    Raises:
+        ValueError: naming the setting and the allowed values.
+    """
+    from lmc_kornia.twoview.features import DETECTORS
+    from lmc_kornia.twoview.matching import MATCHERS
+
+    resolve_device(cfg.device)  # an unknown device, or CUDA where there is none, named now
+    methods = ("ransac", "usac_magsac", "poselib")
+    if cfg.estimator.method not in methods:
+        raise ValueError(f"estimator.method must be one of {list(methods)}, got {cfg.estimator.method!r}")
+    if cfg.estimator.method == "poselib":
+        try:
+            import poselib  # noqa: F401
+        except ImportError as err:
+            raise ValueError(
+                "estimator.method=poselib needs the poselib package (pip install poselib)"
+            ) from err
+    if cfg.get("robustness") and cfg.shard:
+        raise ValueError(
+            "+eval_experiment=robustness does not shard (merge= joins the per-pair rows only): run it whole"
+        )
+    if cfg.estimator.preset not in ("yfcc", "sun3d"):
+        raise ValueError(f"estimator.preset must be yfcc or sun3d, got {cfg.estimator.preset!r}")
+    if cfg.pairs_file:
+        if cfg.features.detector not in DETECTORS:
+            raise ValueError(
+                f"features.detector must be one of {list(DETECTORS)}, got {cfg.features.detector!r}"
+            )
+        if cfg.matching.matcher not in MATCHERS:
+            raise ValueError(
+                f"matching.matcher must be one of {list(MATCHERS)}, got {cfg.matching.matcher!r}"
+            )
+    out = Path(cfg.output_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"output_dir={out} is not writable ({err})") from err
+
+
+def _write_report(out: Path, name: str, summary: dict[str, dict[str, Any]], pairs: int) -> None:
+    table = markdown_table(summary)
+    print(f"\n{name}: {pairs} pairs\n{table}")
+    write_text_atomic(out / "results.md", table + "\n")
+
+
+def merge(cfg: DictConfig) -> dict[str, Any]:
+    """``merge=[dir or results.json, ...]``: one report from the shards of ``evaluate shard=i/n``
+    (the same ``results.json``/``.md`` and pose plot an unsharded run writes, without figures)."""
+    paths = [Path(p) / "results.json" if Path(p).is_dir() else Path(p) for p in cfg.merge]
+    docs = []
+    for p in paths:
+        try:
+            docs.append(json.loads(p.read_text()))
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"merge: cannot read {p} ({err})") from err
+    rows, info = merge_shard_results(docs)
+    summary = {name: summarize(r) for name, r in rows.items()}
+    out = Path(cfg.output_dir)
+    if any(p.parent.resolve() == out.resolve() for p in paths):
+        raise ValueError(f"merge: output_dir={out} holds one of the shards' results; choose another folder")
+    out.mkdir(parents=True, exist_ok=True)
+    errs = {n: [p["pose_err"] for p in r if "pose_err" in p] for n, r in rows.items()}
+    if cfg.plots and any(errs.values()):
+        plot_pose_accuracy({n: e for n, e in errs.items() if e}, out / "pose_accuracy.png")
+    doc = {
+        "config": docs[0]["config"],
+        **info,
+        "merged_from": [str(p) for p in paths],
+        "stages": [d.get("stages", {}) for d in docs],
+        "results": {name: {**summary[name], "per_pair": rows[name]} for name in rows},
+    }
+    write_text_atomic(out / "results.json", json.dumps(finite_json(doc), indent=2, default=json_default))
+    _write_report(out, info["dataset"], summary, info["pairs"])
+    return summary
+
+
+def evaluate_sweep(cfg: DictConfig) -> dict[str, Any]:
+    """``+eval_experiment=ablations sweep_dir=<dir>``: every finished run of a training sweep
+    (:mod:`lmc_kornia.evaluation.ablations`) on each set of ``ablations.sets`` (the same pairs,
+    the same estimator), beside RANSAC on every match; writes ``ablations.json`` and ``.md``."""
+    from lmc_kornia.evaluation.ablations import (
+        ablation_markdown,
+        ablation_table,
+        orderings,
+        run_facts,
+        sweep_runs,
+    )
+
+    runs, unfinished = sweep_runs(cfg.sweep_dir)
+    if unfinished:
+        log.warning("left out, not finished: %s", unfinished)
+    check_config(cfg)
+    pose = build_pose(cfg)
+    pruners: dict[str, Pruner] = {"none": PRUNERS["none"]()}
+    pruners.update({r.key: LMCNetPruner(str(r.weight), None, cfg.pseudo_focal, cfg.device) for r in runs})
+    per_set: dict[str, dict[str, dict[str, Any]]] = {}
+    for name, overrides in cfg.ablations.sets.items():
+        set_cfg = OmegaConf.merge(cfg, overrides, {"name": name})
+        records, _ = load_records(set_cfg)
+        if not records:
+            raise ValueError(f"ablations.sets.{name} gave no pairs")
+        res = score_pruners(records, pruners, pose, cfg.progress)
+        per_set[name] = {k: summarize(r["per_pair"]) | {"pairs": len(records)} for k, r in res.items()}
+    per_run = [
+        {
+            "variant": r.variant,
+            "seed": r.seed,
+            "path": str(r.path),
+            "facts": run_facts(r, sum(p.numel() for p in pruners[r.key].refiner.net.parameters())),
+            "sets": {name: per_set[name][r.key] for name in per_set},
+        }
+        for r in runs
+    ]
+    table = ablation_table(per_run)
+    reference = {name: per_set[name]["none"] for name in per_set}
+    checks = orderings(table)
+    out = Path(cfg.output_dir)
+    doc = {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "sweep_dir": str(cfg.sweep_dir),
+        "unfinished": unfinished,
+        "table": table,
+        "reference_ransac_all": reference,
+        "orderings": checks,
+        "runs": per_run,
+    }
+    write_text_atomic(out / "ablations.json", json.dumps(finite_json(doc), indent=2, default=json_default))
+    text = ablation_markdown(table, reference, checks)
+    write_text_atomic(out / "ablations.md", text)
+    print(text)
+    return doc
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Run the stages of the module docstring; returns the per-pruner summary."""
+    if cfg.merge:
+        return merge(cfg)
+    if cfg.get("sweep_dir"):
+        return evaluate_sweep(cfg)
+    shard = parse_shard(cfg.shard)
+    check_config(cfg)
+    pose = build_pose(cfg)
+    pruners = build_pruners(cfg, pose)
+    records, stages = load_records(cfg)
+    if not records:
+        where = f" in shard {cfg.shard}" if shard else ""
+        raise ValueError(f"dataset {dataset_name(cfg)!r} gave no pairs{where}")
+    for pruner in pruners.values():
+        pruner.check(records[0], dataset_name(cfg))
+    res = score_pruners(records, pruners, pose, cfg.progress)
+    summary = {name: summarize(r["per_pair"]) for name, r in res.items()}
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    errs = {n: [p["pose_err"] for p in r["per_pair"] if "pose_err" in p] for n, r in res.items()}
+    if cfg.plots and any(errs.values()):
+        plot_pose_accuracy({n: e for n, e in errs.items() if e}, out / "pose_accuracy.png")
+    drawn = []
+    for i, rec in enumerate(records[: cfg.visualize]):
+        for name in pruners:
+            safe = re.sub(r"[^A-Za-z0-9._-]+", "_", f"{i:03d}_{rec['name']}_{name}")
+            p = out / "matches" / f"{safe}.png"
+            if draw_matches(rec, res[name]["kept_masks"][i], p):
+                drawn.append(str(p))
+    extra: dict[str, Any] = {}
+    if cfg.get("robustness"):
+        rb = cfg.robustness
+        extra["robustness"] = robustness(records, pruners, out, rb.extra_outliers, rb.ratio_bins, rb.seed)
+    doc = {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "dataset": dataset_name(cfg),
+        "pairs": len(records),
+        "shard": list(shard) if shard else None,
+        "stages": stages,
+        "results": {name: {**summary[name], "per_pair": res[name]["per_pair"]} for name in pruners},
+        "figures": drawn,
+        **extra,
+    }
+    write_text_atomic(out / "results.json", json.dumps(finite_json(doc), indent=2, default=json_default))
+    _write_report(out, dataset_name(cfg), summary, len(records))
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path="pkg://lmc_kornia.conf", config_name="eval")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point (console script ``lmc-eval``)."""
+    tune_malloc()
+    match_threads_to_cpus()
+    with user_errors("evaluate"):
+        evaluate(cfg)
+
+
+if __name__ == "__main__":
+    main()
