@@ -112,7 +112,8 @@ def filter_matches(
             ``K^{-1}`` weight gets a plausible K (focal ``pseudo_focal`` x the long side).
         batch_size: pairs scored in one batched call of the refiner (the same verdicts as one by
             one; fewer, larger calls are faster per pair).
-        device: where the refiner runs (``None``: CUDA when available, else the CPU).
+        device: where the refiner runs (``None``: CUDA when available, else the CPU); the
+            refiner is moved there and put in eval mode.
 
     Returns:
         ``{"pairs", "missing", "kept", "rejected", "repeated"}`` counts (``repeated``: a pair
