@@ -46,6 +46,9 @@ CAMERA_MODELS = {
     10: ("THIN_PRISM_FISHEYE", 12),
 }
 _MODEL_IDS = {name: i for i, (name, _) in CAMERA_MODELS.items()}
+_PARAM_COUNTS = dict(CAMERA_MODELS.values())
+#: the models :meth:`Camera.pinhole` maps to K and OpenCV distortion coefficients
+_PINHOLE_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV", "FULL_OPENCV")
 
 
 @dataclass
@@ -65,16 +68,8 @@ class Camera:
         """
         p = np.asarray(self.params, dtype=np.float64)
         m = self.model
-        want = {
-            "SIMPLE_PINHOLE": 3,
-            "SIMPLE_RADIAL": 4,
-            "RADIAL": 5,
-            "PINHOLE": 4,
-            "OPENCV": 8,
-            "FULL_OPENCV": 12,
-        }
-        if m in want and len(p) != want[m]:
-            raise ValueError(f"COLMAP camera model {m} has {want[m]} parameters, got {len(p)}")
+        if m in _PINHOLE_MODELS and len(p) != _PARAM_COUNTS[m]:
+            raise ValueError(f"COLMAP camera model {m} has {_PARAM_COUNTS[m]} parameters, got {len(p)}")
         if m in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
             f, cx, cy = p[:3]
             fx = fy = f

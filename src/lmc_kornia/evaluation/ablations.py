@@ -10,6 +10,7 @@ checkpoint, threshold tuned on validation) and ``summary.json`` (written last: t
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,8 +72,6 @@ def sweep_runs(sweep_dir: str | Path) -> tuple[list[SweepRun], list[str]]:
         ValueError: when the folder is missing, holds no finished run, or two runs share a
             variant and seed.
     """
-    import json
-
     root = Path(sweep_dir)
     if not root.is_dir():
         raise ValueError(
