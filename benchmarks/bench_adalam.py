@@ -7,7 +7,10 @@ rounds (median):
 - ``adalam``: ``kornia.feature.adalam.AdalamFilter`` as ``evaluate``'s pruner calls it (ratios²
   as seed scores, orientations and scales, the mutual flags);
 - ``lmcnet <weight>``: ``LMCRefiner.score`` end to end (normalisation, kNN graph, eigen-solve,
-  network) under ``torch.inference_mode``, for each ``--weights``.
+  network) under ``torch.inference_mode``, for each ``--weights``; ``lmcnet <weight> onnxruntime``
+  the same with ``backend="onnxruntime"`` (the network in onnxruntime; ``--backends``), and
+  ``... prefilter=none`` with every match scored (``--prefilters``; the default ``auto`` scores
+  the mutual nearest neighbours only for weights that read the mutual flag).
 
 Pairs: ``nerf_fox_a`` (its first ``--pairs`` pairs; about 20 % inliers) and the internet-photo
 training scenes of ``train_scenes`` (``pt_brandenburg_gate_nerfw14``, ``vggsfm_british_museum``:
@@ -109,14 +112,20 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    backends = ["torch", "onnxruntime"]
+    ap.add_argument("--backends", nargs="+", default=backends, choices=backends)
+    ap.add_argument("--prefilters", nargs="+", default=["auto"], choices=["auto", "none", "mutual"])
     args = ap.parse_args()
     tune_malloc()
     sets = _sets(Path(args.data), args.pairs)
     adalam = AdaLAM()
-    methods = {
-        "adalam": adalam,
-        **{f"lmcnet {w}": _lmcnet(LMCRefiner.from_pretrained(w).eval()) for w in args.weights},
-    }
+    methods = {"adalam": adalam}
+    for w in args.weights:
+        for backend in args.backends:
+            for pre in args.prefilters:
+                refiner = LMCRefiner.from_pretrained(w, backend=backend, prefilter=pre).eval()
+                name = f"lmcnet {w}" + ("" if backend == "torch" else f" {backend}")
+                methods[name + ("" if pre == "auto" else f" prefilter={pre}")] = _lmcnet(refiner)
     result: dict = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,

@@ -69,8 +69,8 @@ def _flops(fn: Callable[[], object]) -> int:
 def breakdown(n: int, repeat: int, peak: float) -> dict:
     """Median ms of every stage of a training step at batch 8 and N matches per pair."""
     from lmc_kornia.data import SyntheticConfig, pad_collate
-    from lmc_kornia.data.stream import Draw
-    from lmc_kornia.data.synthetic import SyntheticStream
+    from lmc_kornia.data.datasets.synthetic import SyntheticStream
+    from lmc_kornia.data.pipeline.stream import Draw
     from lmc_kornia.graph import laplacian_eigs
     from lmc_kornia.model import LMCNet
     from lmc_kornia.training.losses import balanced_bce, geometric_loss

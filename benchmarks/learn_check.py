@@ -25,8 +25,8 @@ from torchmetrics.functional.classification import binary_auroc
 
 from lmc_kornia import LMCRefiner
 from lmc_kornia.data import SyntheticConfig
-from lmc_kornia.data.stream import Draw
-from lmc_kornia.data.synthetic import SyntheticStream
+from lmc_kornia.data.datasets.synthetic import SyntheticStream
+from lmc_kornia.data.pipeline.stream import Draw
 from lmc_kornia.evaluation.metrics import PairF1
 
 GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)

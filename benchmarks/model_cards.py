@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lmc_kornia.data.detrac import detrac_labels, read_detrac_xml
+from lmc_kornia.data.datasets.detrac import detrac_labels, read_detrac_xml
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import OpenCVEstimator

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from lmc_kornia import LMCRefiner, tune_malloc
-from lmc_kornia.data.scenes import read_scene, relative_pose
+from lmc_kornia.data.datasets.scenes import read_scene, relative_pose
 from lmc_kornia.evaluation.metrics import pose_error_deg
 from lmc_kornia.twoview.drawing import draw_probabilities
 from lmc_kornia.twoview.estimators import OpenCVEstimator
@@ -51,7 +51,7 @@ def read_pair(data: Path, index: int) -> PairEntry:
 
 def read_scene_pair(folder: Path, a: int, b: int) -> PairEntry:
     """Views ``a`` and ``b`` of a posed scene folder (``images/`` + ``cameras.json``, the
-    layout of :mod:`lmc_kornia.data.scenes`)."""
+    layout of :mod:`lmc_kornia.data.datasets.scenes`)."""
     scene = read_scene(folder)
     n0, n1 = scene.images[a], scene.images[b]
     r, t = relative_pose(scene.T_cw[n0], scene.T_cw[n1])

@@ -116,8 +116,8 @@ def cache_contents(path) -> dict[str, np.ndarray]:
 
 def tiny_cache(path, source, n_pairs=3):
     """A prepared cache of synthetic pairs (pixels, labels, features; K, R, t for "pairs")."""
-    from lmc_kornia.data.cache import open_cache, write_pair
-    from lmc_kornia.data.synthetic import SyntheticConfig, sample_pair
+    from lmc_kornia.data.datasets.synthetic import SyntheticConfig, sample_pair
+    from lmc_kornia.data.pipeline.cache import open_cache, write_pair
 
     mode = "static" if source == "pairs" else "dynamic"
     with open_cache(path, source) as f:
@@ -228,7 +228,7 @@ main()
 
 def sigkill_driver(cli: str, patched: str, n: int, counted: str = "") -> str:
     """A ``python -c`` script that runs CLI module ``cli`` (its Hydra arguments follow) and
-    SIGKILLs itself right after the ``n``-th :func:`~lmc_kornia.data.cache.write_group` call of
+    SIGKILLs itself right after the ``n``-th :func:`~lmc_kornia.data.pipeline.cache.write_group` call of
     module ``patched`` that writes to a file whose name contains ``counted`` has been flushed:
     a crash, an OOM kill or a pulled plug between two entries, deterministically (an outside
     kill timed by a file's growth can land inside an HDF5 write, which is not survivable)."""

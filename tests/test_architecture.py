@@ -19,7 +19,7 @@ CLIS = {"cli", *COMMANDS}
 #: the layers, lowest first (docs/architecture.md): a module imports only from lower layers or its
 #: own unit; units of one layer do not import each other
 LAYERS = [
-    {"_version", "checks", "files", "runtime"},
+    {"_version", "checks", "files", "flat", "runtime"},
     {"graph"},
     {"model"},
     {"lmf", "refiner"},
@@ -131,11 +131,12 @@ def test_the_readers_of_data_formats_do_not_need_lightning():
     code = (
         "import sys\n"
         "from lmc_kornia.hloc import read_cameras\n"
-        "from lmc_kornia.data.colmap import read_model\n"
-        "from lmc_kornia.data.cache import read_cache\n"
+        "from lmc_kornia.data.datasets.colmap import read_model\n"
+        "from lmc_kornia.data.pipeline.cache import read_cache\n"
         "assert not [m for m in sys.modules if m.split('.')[0] in ('lightning', 'pytorch_lightning')]\n"
         "import lmc_kornia.data as d\n"
-        "assert d.PreparedDataModule.__module__ == 'lmc_kornia.data.prepared' and 'sample_pair' in dir(d)\n"
+        "assert d.PreparedDataModule.__module__ == 'lmc_kornia.data.pipeline.prepared'\n"
+        "assert 'sample_pair' in dir(d)\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]

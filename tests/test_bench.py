@@ -49,7 +49,7 @@ def test_bench_adalam_runs_on_real_pairs_and_reports_ratios(data_dir):
     import sys
 
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_adalam.py"), "--data", str(data_dir)]
-    cmd += ["--pairs", "1", "--rounds", "1", "--threads", "1", "--weights", "pose-v3"]
+    cmd += ["--pairs", "1", "--rounds", "1", "--threads", "1", "--weights", "pose-v3", "--backends", "torch"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout)

@@ -519,7 +519,8 @@ def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(
         "mutual": torch.from_numpy(put["mutual"]).float(),
     }
     torch.manual_seed(0)
-    refiner = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.5).eval()  # a side-information net
+    # a side-information net; export_inputs gives every row, so compare with no pre-filter
+    refiner = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.5, prefilter="none").eval()
     with torch.no_grad():
         refiner.net.geom_embed.weight[:, 6:] = torch.randn_like(refiner.net.geom_embed.weight[:, 6:])
     inputs = refiner.export_inputs(data)
@@ -538,3 +539,41 @@ def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(
     assert (kept_onnx != kept).float().mean() < 0.005  # the same set (a borderline match may flip)
     with pytest.raises(ValueError, match="one pair"):
         refiner.export_inputs({**data, "batch_indexes": torch.ones(len(px), dtype=torch.long)})
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_evaluate_scores_pruners_after_disk_and_lightglue_with_its_confidences(data_dir, tmp_path):
+    # #25 item 3: DISK + LightGlue as the evaluation's features/matcher; its confidences reach the
+    # records as match_scores, and the refiner's inputs are LightGlue's own matches
+    from lmc_kornia.cli.evaluate import evaluate
+    from tests.helpers import eval_cfg
+
+    disk = _scm_weights() / "disk-depth-save.pth"
+    fox = data_dir / "nerf_fox_a"
+    base = [
+        f"pairs_file={fox / 'pairs_with_gt.txt'}",
+        f"image_dir={fox}",
+        "features=disk",
+        f"features.weights={disk}",
+        "features.num_features=1024",
+        "features.resize_max=480",
+        "matching.matcher=lightglue",
+        "max_pairs=1",
+        "plots=false",
+        "visualize=0",
+        "progress=false",
+        f"cache_dir={tmp_path / 'cache'}",
+    ]
+    res = evaluate(
+        eval_cfg([*base, "pruners=[none,lmcnet]", "checkpoint=pose-v2", f"output_dir={tmp_path / 'a'}"])
+    )
+    assert res["none"]["kept"] > 50 and res["lmcnet"]["kept"] <= res["none"]["kept"]
+    assert "auc@10" in res["lmcnet"]
+    # a looser threshold gives more matches (a separate cache entry: the threshold is in its hash)
+    loose = evaluate(
+        eval_cfg([*base, "matching.filter_threshold=0.01", "pruners=[none]", f"output_dir={tmp_path / 'b'}"])
+    )
+    assert loose["none"]["kept"] > res["none"]["kept"]
+    with pytest.raises(ValueError, match="needs features=disk"):
+        evaluate(eval_cfg([*base[:2], "matching.matcher=lightglue", f"output_dir={tmp_path / 'c'}"]))

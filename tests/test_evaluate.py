@@ -10,7 +10,7 @@ import torch
 
 from lmc_kornia import LMCRefiner
 from lmc_kornia.cli.evaluate import evaluate
-from lmc_kornia.data.mismatch import MismatchPairs, read_mismatch_mat
+from lmc_kornia.data.datasets.mismatch import MismatchPairs, read_mismatch_mat
 from tests.helpers import eval_cfg as _cfg
 
 
@@ -226,7 +226,7 @@ def _pose_err(res, pair):
 
 
 def test_estimators_and_presets():
-    from lmc_kornia.data.synthetic import sample_pair
+    from lmc_kornia.data.datasets.synthetic import sample_pair
     from lmc_kornia.twoview.estimators import OpenCVEstimator, PairPose, make_estimator, preset_threshold
 
     pair = sample_pair(3)
@@ -260,7 +260,7 @@ def test_every_essential_matrix_candidate_is_tried():
     cheirality-consistent inliers is kept, not the first."""
     import cv2
 
-    from lmc_kornia.data.synthetic import sample_pair
+    from lmc_kornia.data.datasets.synthetic import sample_pair
     from lmc_kornia.twoview.estimators import OpenCVEstimator
 
     pair = sample_pair(5)
@@ -280,7 +280,7 @@ def test_every_essential_matrix_candidate_is_tried():
 
 def test_poselib_estimator_on_all_matches():
     poselib = pytest.importorskip("poselib")  # optional: pip install lmc_kornia[poselib]
-    from lmc_kornia.data.synthetic import sample_pair
+    from lmc_kornia.data.datasets.synthetic import sample_pair
     from lmc_kornia.twoview.estimators import PoselibEstimator
 
     assert poselib is not None

@@ -16,6 +16,7 @@ from lmc_kornia.graph import (
     solve_smooth,
     spectral_smooth,
 )
+from lmc_kornia.graph.eigensolver import _select
 
 
 def _projector(u: torch.Tensor) -> torch.Tensor:
@@ -262,7 +263,7 @@ def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monk
     # k_e = 16 (24 columns of 800 rows): the first cut at its floor, the first round ends in
     # Rayleigh-Ritz; k_e = 64 (96 columns): the cut follows the block's width, the first round
     # ends in a Cholesky QR and the low estimate is only seen after the second round's filter
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     xs = torch.rand(1, 800, 4, dtype=torch.float64)
     lap = graph_laplacian(xs, dtype=torch.float64)
@@ -278,7 +279,7 @@ def test_lanczos_estimate_bounds_lambda_max_and_a_low_estimate_is_recovered(monk
 
 
 def test_rayleigh_ritz_whitening_and_qr_paths_agree(monkeypatch):
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     xs = torch.rand(1, 400, 4, dtype=torch.float64)
     lap = graph_laplacian(xs, dtype=torch.float64)
@@ -323,7 +324,7 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
     # a cut at 0.99 λ_max maps λ = 0 to t ≈ -199, where T_24 overflows float32 unless the
     # iterates are rescaled; real padded training batches reached this cut. Two items with
     # very different growth (cuts 0.99 and 0.1 λ_max): each is rescaled by its own maximum.
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     lap = graph_laplacian(torch.rand(2, 600, 4, dtype=torch.float64), dtype=torch.float64)
     upper = graph.lanczos_upper_bound(lap) * 1.01
@@ -339,7 +340,7 @@ def test_float32_chebyshev_filter_stays_finite_with_the_cut_near_lambda_max():
     assert (theta[:, 0] < lam[:, 40]).all()
     # and equals filtering the item alone, and the unscaled recurrence in float64 (both up to
     # the positive column scales of the rescaling)
-    second = graph._select(lap, torch.tensor([1]))
+    second = _select(lap, torch.tensor([1]))
     alone = graph._chebyshev_filter(second, second.rows(), x[600:], 24, cut[1:], upper[1:])
     dense = second.to_dense()[0]
     c, e = (upper[1] + cut[1]) / 2, (upper[1] - cut[1]) / 2
@@ -359,7 +360,7 @@ def test_locked_pairs_give_the_dense_eigenpairs_in_a_batch(monkeypatch):
     # k_e = 64 at N = 800 with a first cut at 0.1 λ_max (below the 96th eigenvalue): the leading
     # pairs reach the filter's floor after two rounds and are locked, so later rounds filter
     # fewer columns; the result must not notice
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
     from lmc_kornia.data import SyntheticConfig, sample_pair
 
     monkeypatch.setattr(graph, "_FIRST_CUT_PER_COLUMN", 0.0)
@@ -391,7 +392,7 @@ def test_first_round_rayleigh_ritz_is_left_out_only_where_the_cut_follows_the_bl
     # k_e = 48 (72 columns) at N = 600: the first cut 1.5 * 72 / 600 = 0.18 λ_max follows the
     # block's width, and a Cholesky QR stands in for the first round's Rayleigh-Ritz step; with
     # the cut at its floor (1.5 p / n below 0.1) the step runs. Both give the dense eigenpairs.
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
     from lmc_kornia.data import SyntheticConfig, sample_pair
 
     if not width_cut:
@@ -421,7 +422,7 @@ def test_first_round_rayleigh_ritz_is_left_out_only_where_the_cut_follows_the_bl
 
 
 def test_cholesky_qr_is_an_orthonormal_basis_of_the_span():
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     gen = torch.Generator().manual_seed(0)
     y = torch.randn(2, 500, 40, generator=gen, dtype=torch.float64)
@@ -439,7 +440,7 @@ def test_cholesky_qr_is_an_orthonormal_basis_of_the_span():
 def test_locality_order_is_a_per_item_relabelling_with_a_narrow_band():
     # P L Pᵀ of every item, its diagonal, mask and kNN lists relabelled alike, the padding rows
     # kept in their item's block; the band of a random-order graph narrows several times
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     xs = torch.rand(2, 900, 4, dtype=torch.float64)
     mask = torch.ones(2, 900, dtype=torch.bool)
@@ -474,7 +475,7 @@ def test_eigenpairs_in_locality_order_equal_those_in_the_given_order(monkeypatch
     # the reordered solve runs the same iteration (start block reordered alike, the same λ_max
     # estimate): its eigenpairs, mapped back, are those of the plain solve; and it is taken for
     # large blocks on the CPU only
-    import lmc_kornia.graph.eigensolver as graph
+    import lmc_kornia.graph.chebyshev as graph
 
     calls = []
     order_fn = graph._locality_order

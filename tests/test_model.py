@@ -234,7 +234,7 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_masked_batch_norm_equals_batch_norm_on_real_rows():
-    from lmc_kornia.model.ops import MaskedBatchNorm
+    from lmc_kornia.model.norms import MaskedBatchNorm
 
     torch.manual_seed(0)
     x = torch.randn(3, 5, 40, dtype=torch.float64)
@@ -312,7 +312,7 @@ def test_pointwise_conv_equals_conv1d():
 def test_fast_instance_norm_equals_torch_instance_norm(dtype):
     import torch.nn.functional as F
 
-    from lmc_kornia.model.ops import instance_norm_affine
+    from lmc_kornia.model.norms import instance_norm_affine
 
     torch.manual_seed(0)
     # float32 is compared with the exact (float64) norm of the same inputs, as torch's own
@@ -340,7 +340,7 @@ def test_fast_instance_norm_equals_torch_instance_norm(dtype):
 def test_training_norms_from_raw_moments_equal_torchs(dtype):
     import torch.nn.functional as F
 
-    from lmc_kornia.model.ops import MaskedBatchNorm, _BatchNormTrain, instance_norm
+    from lmc_kornia.model.norms import MaskedBatchNorm, _BatchNormTrain, instance_norm
 
     torch.manual_seed(0)
     tol = 5e-5 if dtype == torch.float32 else 1e-10
@@ -386,7 +386,7 @@ def test_fused_instance_then_batch_norm_equals_the_composition(dtype):
     import torch.nn.functional as F
 
     from lmc_kornia.model.layers import NormActConv
-    from lmc_kornia.model.ops import MaskedBatchNorm, _InstanceBatchNormTrain, instance_batch_norm
+    from lmc_kornia.model.norms import MaskedBatchNorm, _InstanceBatchNormTrain, instance_batch_norm
 
     torch.manual_seed(0)
     tol = 5e-5 if dtype == torch.float32 else 1e-10
@@ -445,7 +445,7 @@ def test_fused_masked_instance_then_batch_norm_equals_the_composition():
     # the padded-batch version: statistics over real rows only (an item with none included),
     # padding rows 0, the same output, gradients and running statistics as the masked instance
     # norm and batch norm composed, and gradchecked
-    from lmc_kornia.model.ops import (
+    from lmc_kornia.model.norms import (
         MaskedBatchNorm,
         _MaskedInstanceBatchNorm,
         instance_batch_norm,
@@ -495,7 +495,7 @@ def _masked_norm_reference(x, w, eps, dims):
 
 
 def test_fused_masked_norms_equal_the_plain_formula_and_gradcheck():
-    from lmc_kornia.model.ops import MaskedBatchNorm, _MaskedBatchNorm, _MaskedInstanceNorm
+    from lmc_kornia.model.norms import MaskedBatchNorm, _MaskedBatchNorm, _MaskedInstanceNorm
 
     torch.manual_seed(0)
     x = torch.randn(3, 4, 11, dtype=torch.float64, requires_grad=True)

@@ -15,10 +15,10 @@ import pytest
 
 from lmc_kornia.cli.prepare import prepare
 from lmc_kornia.data import PreparedDataModule, PreparedPairs
-from lmc_kornia.data.cache import open_cache, write_pair
-from lmc_kornia.data.detrac import read_detrac_xml
-from lmc_kornia.data.jobs import Terminated, sigterm_raises
-from lmc_kornia.data.oanet import OANetRawSource
+from lmc_kornia.data.datasets.detrac import read_detrac_xml
+from lmc_kornia.data.datasets.oanet import OANetRawSource
+from lmc_kornia.data.pipeline.cache import open_cache, write_pair
+from lmc_kornia.data.pipeline.jobs import Terminated, sigterm_raises
 from tests.helpers import cache_contents as _contents
 from tests.helpers import prepare_cfg as _cfg
 from tests.helpers import run_steps, sigkill_driver
@@ -103,7 +103,7 @@ def _start_prepare(data_dir, tmp_path, max_pairs, kill_after=None, **popen):
         cmd = [
             sys.executable,
             "-c",
-            sigkill_driver("lmc_kornia.prepare", "lmc_kornia.data.cache", kill_after),
+            sigkill_driver("lmc_kornia.prepare", "lmc_kornia.data.pipeline.cache", kill_after),
             *args,
         ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **popen)

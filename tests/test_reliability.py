@@ -155,7 +155,7 @@ def test_official_layout_mismatch_is_summarised_not_dumped(reference_dir):
 
 def test_a_corrupt_cache_gives_a_clear_error(tmp_path):
     from lmc_kornia.data import PreparedPairs
-    from lmc_kornia.data.cache import open_cache, write_pair
+    from lmc_kornia.data.pipeline.cache import open_cache, write_pair
 
     path = tmp_path / "c.h5"
     with open_cache(path, "pairs") as f:
@@ -455,7 +455,7 @@ main()
 
 
 def _named_cache(path, prefix, n=3):
-    from lmc_kornia.data.cache import open_cache, write_pair
+    from lmc_kornia.data.pipeline.cache import open_cache, write_pair
 
     with open_cache(path, "pairs", {"kind": "test"}) as f:
         for i in range(n):
@@ -496,7 +496,7 @@ def test_an_interrupted_merge_leaves_the_output_as_it_was_and_the_rerun_complete
 
 def test_merges_that_cannot_be_done_say_why(tmp_path):
     from lmc_kornia.cli.prepare import prepare
-    from lmc_kornia.data.cache import merge_caches, open_cache, write_pair
+    from lmc_kornia.data.pipeline.cache import merge_caches, open_cache, write_pair
     from tests.helpers import prepare_cfg
 
     a = _named_cache(tmp_path / "a.h5", "a")
@@ -607,7 +607,7 @@ def test_a_prepared_cache_another_process_is_writing_is_not_called_broken(tmp_pa
     import subprocess
     import sys
 
-    from lmc_kornia.data.cache import read_cache
+    from lmc_kornia.data.pipeline.cache import read_cache
 
     path = _named_cache(tmp_path / "c.h5", "a")
     holder = subprocess.Popen(
@@ -641,7 +641,7 @@ def test_a_full_disk_stops_a_cache_write_cleanly_before_hdf5_fails(tmp_path, mon
     import shutil
     from collections import namedtuple
 
-    from lmc_kornia.data import cache
+    from lmc_kornia.data.pipeline import cache
 
     path = _named_cache(tmp_path / "c.h5", "a", n=2)
     usage = namedtuple("usage", "total used free")
@@ -660,7 +660,7 @@ def test_remaining_unchecked_settings_are_refused_by_name(tmp_path, caplog):
     # architecture with an INFO line only
     from lmc_kornia.cli.hloc_filter import run as hloc_run
     from lmc_kornia.data import PreparedPairs
-    from lmc_kornia.data.cache import open_cache
+    from lmc_kornia.data.pipeline.cache import open_cache
     from lmc_kornia.training.warm_start import init_from
     from lmc_kornia.twoview.pruners import LMCNetPruner
     from tests.helpers import CONF, compose

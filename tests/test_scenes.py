@@ -11,7 +11,7 @@ import torch
 from kornia.geometry.epipolar import fundamental_from_essential, sampson_epipolar_distance
 
 from lmc_kornia.cli.prepare import prepare
-from lmc_kornia.data.colmap import (
+from lmc_kornia.data.datasets.colmap import (
     Camera,
     ColmapSource,
     Image,
@@ -20,10 +20,10 @@ from lmc_kornia.data.colmap import (
     rotation_to_qvec,
     write_model,
 )
-from lmc_kornia.data.mix import InlierMix
-from lmc_kornia.data.prepared import PreparedDataModule, PreparedPairs
-from lmc_kornia.data.scenes import PairSelection, Scene, ScenesSource, candidate_pairs, read_scene
-from lmc_kornia.data.stream import Draw
+from lmc_kornia.data.datasets.scenes import PairSelection, Scene, ScenesSource, candidate_pairs, read_scene
+from lmc_kornia.data.pipeline.mix import InlierMix
+from lmc_kornia.data.pipeline.prepared import PreparedDataModule, PreparedPairs
+from lmc_kornia.data.pipeline.stream import Draw
 from lmc_kornia.twoview.geometry import epipolar_labels, essential_from_pose
 from lmc_kornia.twoview.io import read_gray
 from tests.helpers import cache_contents as _contents

@@ -158,3 +158,74 @@ def test_training_batches_carry_the_side_channels_the_model_reads(tmp_path):
     assert module(batch).shape == (2, 50)
     with pytest.raises(ValueError, match="missing: mutual"):
         module({k: v for k, v in batch.items() if k != "mutual"})
+
+
+def test_the_mutual_prefilter_scores_the_mutual_subset_as_if_given_alone():
+    from lmc_kornia.model.side import PREFILTERED_LOGIT
+
+    torch.manual_seed(0)
+    r = LMCRefiner(side_info=["ratio", "mutual"], **SMALL).eval()
+    assert r.prefilter == "mutual"  # "auto" for a weight that reads the mutual flag
+    k0, k1 = _pair(200)
+    g = torch.Generator().manual_seed(1)
+    ratio, mutual = torch.rand(1, 200, generator=g), (torch.rand(1, 200, generator=g) > 0.4).float()
+    full = r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual)
+    keep = mutual[0] > 0.5
+    alone = r.score(k0[:, keep], k1[:, keep], K0=K, K1=K, ratio=ratio[:, keep], mutual=mutual[:, keep])
+    torch.testing.assert_close(full[0, keep], alone[0], atol=1e-4, rtol=1e-4)
+    assert (full[0, ~keep] == PREFILTERED_LOGIT).all()
+    # the dict API and a padded batch give the same
+    d = {"keypoints0": k0[0], "keypoints1": k1[0], "K0": K, "K1": K, "ratio": ratio[0], "mutual": mutual[0]}
+    out = r(d)
+    torch.testing.assert_close(out["inlier_logits"], full[0], atol=1e-4, rtol=1e-4)
+    assert not out["inliers"][~keep].any()
+    # "none": every match is scored, as before the pre-filter
+    r.prefilter = "none"
+    assert not torch.allclose(r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual)[0, keep], alone[0])
+    # no mutual match: every row dropped, no NaN; a learned matcher's input is not filtered
+    r.prefilter = "mutual"
+    none_kept = r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=torch.zeros_like(mutual))
+    assert (none_kept == PREFILTERED_LOGIT).all()
+    learned = LMCRefiner(side_info=["ratio", "mutual", "match_scores"], **SMALL).eval()
+    assert learned.prefilter == "mutual"
+    scored = learned.score(k0, k1, K0=K, K1=K, match_scores=ratio)
+    assert torch.isfinite(scored).all() and not (scored == PREFILTERED_LOGIT).any()
+    # descriptor cues of a learned matcher's matches (match_scores given too): not filtered either
+    with_scores = r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual, match_scores=ratio)
+    r.prefilter = "none"
+    assert torch.equal(with_scores, r.score(k0, k1, K0=K, K1=K, ratio=ratio, mutual=mutual))
+
+
+def test_the_prefilter_setting_is_checked_against_the_weight():
+    assert LMCRefiner(**SMALL).prefilter == "none"  # coordinates only: nothing to filter on
+    with pytest.raises(ValueError, match="prefilter='mutual' needs a weight that reads the mutual flag"):
+        LMCRefiner(prefilter="mutual", **SMALL)
+    with pytest.raises(ValueError, match="prefilter must be one of"):
+        LMCRefiner(prefilter="ratio", side_info=["ratio", "mutual"], **SMALL)
+    assert LMCRefiner.from_pretrained("pose-v3").prefilter == "mutual"
+    assert LMCRefiner.from_pretrained("pose-v3", prefilter="none").prefilter == "none"
+    assert LMCRefiner.from_pretrained("pose-v2").prefilter == "none"
+
+
+def test_the_evaluation_pruner_applies_the_refiners_prefilter(tmp_path):
+    from lmc_kornia.twoview.geometry import normalize_matches
+    from lmc_kornia.twoview.pruners import LMCNetPruner
+
+    torch.manual_seed(0)
+    path = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.5, **SMALL).save_pretrained(
+        tmp_path / "w.pt"
+    )
+    k0, k1 = _pair(200)
+    g = torch.Generator().manual_seed(1)
+    ratio, mutual = torch.rand(200, generator=g), (torch.rand(200, generator=g) > 0.4).float()
+    px = torch.cat([k0[0], k1[0]], -1).double().numpy()
+    rec = {"xs": normalize_matches(px, K.double().numpy(), K.double().numpy()), "norm": "intrinsics"}
+    rec |= {"ratio": ratio.numpy(), "mutual": mutual.numpy() > 0}
+    for pre in ("auto", "none"):
+        pruner = LMCNetPruner(str(path), prefilter=pre)
+        want = pruner.refiner(
+            {"keypoints0": k0[0], "keypoints1": k1[0], "K0": K, "K1": K, "ratio": ratio, "mutual": mutual}
+        )["inliers"]
+        got = pruner(rec)
+        assert np.array_equal(got, want.numpy()), pre
+    assert not LMCNetPruner(str(path))(rec)[mutual.numpy() == 0].any()

@@ -9,9 +9,9 @@ import torch
 
 from lmc_kornia.cli.prepare import prepare
 from lmc_kornia.data import PreparedDataModule, PreparedPairs
-from lmc_kornia.data.davis import davis_labels
-from lmc_kornia.data.stream import ConcatPairs, Draw
-from lmc_kornia.data.warps import apply_h, dynamic_labels, random_homography, static_labels
+from lmc_kornia.data.datasets.davis import davis_labels
+from lmc_kornia.data.datasets.warps import apply_h, dynamic_labels, random_homography, static_labels
+from lmc_kornia.data.pipeline.stream import ConcatPairs, Draw
 from lmc_kornia.graph import laplacian_eigs
 from lmc_kornia.twoview.matching import match_attributes
 from tests.helpers import prepare_cfg as _cfg

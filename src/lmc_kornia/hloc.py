@@ -67,7 +67,7 @@ def read_pairs(path: str | Path) -> list[tuple[str, str]]:
 def read_cameras(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per-image intrinsics: hloc's query lists with intrinsics, ``name MODEL W H params...``
     (COLMAP camera models). Returns ``name -> (K (3, 3), distortion coefficients)``."""
-    from lmc_kornia.data.colmap import Camera
+    from lmc_kornia.data.datasets.colmap import Camera
 
     out = {}
     for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):

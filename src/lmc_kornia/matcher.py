@@ -54,6 +54,8 @@ class LMCMatcher(nn.Module):
         th: its ratio threshold (``snn``/``smnn``).
         threshold: inlier threshold on the probability (None: the weight's).
         pseudo_focal: K from the image size for ``K^{-1}`` weights without intrinsics.
+        backend: :meth:`LMCRefiner.set_backend`'s (``"torch"`` or ``"onnxruntime"``) for a named
+            weight; a given refiner keeps its own.
 
     Example:
         >>> matcher = LMCMatcher(LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4))
@@ -72,6 +74,7 @@ class LMCMatcher(nn.Module):
         th: float = 0.8,
         threshold: float | None = None,
         pseudo_focal: float = 1.0,
+        backend: str = "torch",
     ) -> None:
         super().__init__()
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
@@ -81,7 +84,7 @@ class LMCMatcher(nn.Module):
             refiner = copy.copy(pretrained)
             refiner._modules = dict(pretrained._modules)
         else:
-            refiner = LMCRefiner.from_pretrained(pretrained)
+            refiner = LMCRefiner.from_pretrained(pretrained, backend=backend)
         self.refiner = refiner
         if threshold is not None:
             self.refiner.threshold = float(threshold)

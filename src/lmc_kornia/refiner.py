@@ -29,25 +29,26 @@ from torch import Tensor, nn
 
 from lmc_kornia.checks import check_finite_rows, check_mask
 from lmc_kornia.files import atomic_path
+from lmc_kornia.flat import FlatLayout, pack_rows
 from lmc_kornia.model import LMCNet
-from lmc_kornia.model.normalization import (
-    NORMALIZATIONS,
-    normalize_with_image_size,
-    normalize_with_intrinsics,
+from lmc_kornia.model.normalization import NORMALIZATIONS, normalize_pixels
+from lmc_kornia.model.side import (
+    PREFILTERED_LOGIT,
+    SIDE_CHANNELS,
+    prefilter_mask,
+    resolve_prefilter,
+    side_tensor,
 )
-from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
-from lmc_kornia.model.weights import FORMAT_VERSION, known_weights, load_checkpoint_file, resolve_weight
+from lmc_kornia.model.weights import (
+    FORMAT_VERSION,
+    check_checkpoint,
+    known_weights,
+    load_checkpoint_file,
+    resolve_weight,
+)
 
-
-def _as_hw(hw: Any, b: int, name: str, device: torch.device) -> Tensor:
-    t = torch.as_tensor(hw, dtype=torch.float64, device=device)
-    if t.shape in ((2,), (1, 2)):
-        t = t.expand(b, 2)
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} has NaN or Inf image sizes: {t.tolist()}")
-    if t.shape != (b, 2):
-        raise ValueError(f"{name} must be (H, W) or (B, 2) image sizes as (H, W), got shape {tuple(t.shape)}")
-    return t
+#: the inference backends of :meth:`LMCRefiner.set_backend`
+BACKENDS = ("torch", "onnxruntime")
 
 
 class LMCRefiner(nn.Module):
@@ -60,6 +61,12 @@ class LMCRefiner(nn.Module):
             (its validation-tuned value), or 0.95 (the reference's) without one.
         normalization: ``"intrinsics"`` or ``"image"`` (see the module docstring); a loaded
             checkpoint's own value wins.
+        backend: ``"torch"`` (eager) or ``"onnxruntime"``: inference runs the network exported to
+            ONNX in onnxruntime (:meth:`set_backend`).
+        prefilter: ``"auto"`` (the default: ``"mutual"`` for weights that read the mutual flag),
+            ``"none"`` or ``"mutual"``: score only the mutual nearest neighbours among matches
+            given with ``mutual`` flags, the others get logit -10
+            (:func:`~lmc_kornia.model.side.prefilter_mask`).
         **model_conf: :class:`~lmc_kornia.model.LMCNet` options (ignored with ``pretrained``).
 
     Example:
@@ -75,9 +82,12 @@ class LMCRefiner(nn.Module):
         pretrained: str | os.PathLike | None = None,
         threshold: float | None = None,
         normalization: str = "intrinsics",
+        backend: str = "torch",
+        prefilter: str = "auto",
         **model_conf: Any,
     ) -> None:
         super().__init__()
+        self.backend, self._onnx = "torch", None
         if normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
@@ -97,6 +107,33 @@ class LMCRefiner(nn.Module):
             self.net, self.normalization, self.meta = other.net, other.normalization, other.meta
             self.threshold = other.threshold if threshold is None else float(threshold)
         self.eval()
+        self.set_backend(backend)
+        self.prefilter = resolve_prefilter(prefilter, self.net.conf["side_info"])
+
+    def set_backend(self, backend: str, cache_dir: str | os.PathLike | None = None) -> LMCRefiner:
+        """Run inference eagerly (``"torch"``) or in onnxruntime (``"onnxruntime"``).
+
+        With ``"onnxruntime"`` the network (not the kNN graph or the eigen-solve) is exported to
+        ONNX once per weight (cached in ``cache_dir``, default
+        :func:`~lmc_kornia.model.onnx_backend.onnx_cache_dir`; exported again when the weights
+        change) and eval-mode, no-gradient, float32 CPU calls run it there; everything else
+        (training, gradients, CUDA, float64, items of at most ``max(knn, k_e)`` matches) runs
+        eagerly. The logits agree with eager ones to about 1e-4. Returns ``self``.
+
+        Raises:
+            ValueError: an unknown backend, or ``"onnxruntime"`` for a ``spectral="solve"`` model.
+            ImportError: ``"onnxruntime"`` without the ``export`` extra installed.
+        """
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "onnxruntime":
+            from lmc_kornia.model.onnx_backend import OnnxNetwork
+
+            self._onnx = OnnxNetwork(self.net, cache_dir)
+        else:
+            self._onnx = None
+        self.backend = backend
+        return self
 
     # ------------------------------------------------------------------ weights
     @classmethod
@@ -105,11 +142,14 @@ class LMCRefiner(nn.Module):
         name_or_path: str | os.PathLike,
         map_location: str | torch.device = "cpu",
         device: str | torch.device | None = None,
+        backend: str = "torch",
+        prefilter: str = "auto",
     ) -> LMCRefiner:
         """Load a named weight, our plain checkpoint or the authors' checkpoint; strict.
 
-        ``device=`` (kornia's spelling) moves the refiner there after loading. Names also take
-        the ``torch.hub`` spelling (``pose_v2`` for ``pose-v2``).
+        ``device=`` (kornia's spelling) moves the refiner there after loading; ``backend=`` and
+        ``prefilter=`` are the constructor's. Names also take the ``torch.hub`` spelling
+        (``pose_v2`` for ``pose-v2``).
 
         Raises:
             ValueError: unknown name (the message lists the known ones), a file of neither
@@ -121,7 +161,9 @@ class LMCRefiner(nn.Module):
         else:
             ckpt = load_checkpoint_file(src, map_location)
         ref = cls.from_checkpoint_dict(ckpt, source=str(src))
-        return ref.to(device) if device is not None else ref
+        ref = ref.to(device) if device is not None else ref
+        ref.prefilter = resolve_prefilter(prefilter, ref.net.conf["side_info"])
+        return ref.set_backend(backend)
 
     @staticmethod
     def available_weights() -> list[str]:
@@ -131,38 +173,16 @@ class LMCRefiner(nn.Module):
     @classmethod
     def from_checkpoint_dict(cls, ckpt: Mapping[str, Any], source: str = "<dict>") -> LMCRefiner:
         """Build from an in-memory checkpoint of our format or the authors'."""
-        if not isinstance(ckpt, Mapping):
-            raise ValueError(f"{source}: a checkpoint must be a dict, got {type(ckpt).__name__}")
-        if "pytorch-lightning_version" in ckpt:
-            raise ValueError(
-                f"{source}: a Lightning training checkpoint (to resume training with ckpt_path=), not "
-                "a refiner weight: load the run's lmc_refiner.pt, written beside its checkpoints/ "
-                "folder with the tuned threshold"
-            )
+        check_checkpoint(ckpt, source)
         if "network_state_dict" in ckpt:
             ref = cls.__new__(cls)
             nn.Module.__init__(ref)
             ref.net = LMCNet.from_official_checkpoint(ckpt, source=source)
             ref.threshold, ref.normalization = 0.95, "intrinsics"
+            ref.backend, ref._onnx, ref.prefilter = "torch", None, "none"
             ref.meta = {"source": source, "format": "official"}
             return ref.eval()
-        if not {"config", "state_dict"} <= set(ckpt):
-            raise ValueError(f"{source}: not an lmc_kornia checkpoint (needs 'config' and 'state_dict' keys)")
         cfg = ckpt["config"]
-        if not isinstance(cfg, Mapping) or not isinstance(cfg.get("model", {}), Mapping):
-            raise ValueError(f"{source}: the checkpoint's 'config' must be a dict with a 'model' dict")
-        bad = [
-            k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and not bool(v.isfinite().all())
-        ]
-        if bad:
-            raise ValueError(
-                f"{source}: {len(bad)} weight tensor(s) hold NaN or Inf values (e.g. {bad[0]}): a "
-                "diverged or corrupt training run; use another checkpoint"
-            )
-        if int(cfg.get("format_version", FORMAT_VERSION)) > FORMAT_VERSION:
-            raise ValueError(
-                f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}"
-            )
         ref = cls(
             threshold=cfg.get("threshold", 0.95),
             normalization=cfg.get("normalization", "intrinsics"),
@@ -212,26 +232,7 @@ class LMCRefiner(nn.Module):
         hw1: Any = None,
     ) -> Tensor:
         """Pixels :math:`(B, N, 2)` x2 → network input :math:`(B, N, 4)` (see module docstring)."""
-        b = kpts0.shape[0]
-        if (K0 is None) != (K1 is None):
-            raise ValueError("give both K0 and K1 or neither")
-        if K0 is not None and K1 is not None:
-            kind = "intrinsics"
-            K0 = torch.as_tensor(K0, dtype=torch.float64, device=kpts0.device)
-            K1 = torch.as_tensor(K1, dtype=torch.float64, device=kpts0.device)
-            K0 = K0.expand(b, 3, 3) if K0.shape in ((3, 3), (1, 3, 3)) else K0
-            K1 = K1.expand(b, 3, 3) if K1.shape in ((3, 3), (1, 3, 3)) else K1
-            n0 = normalize_with_intrinsics(kpts0.double(), K0, "K0")
-            n1 = normalize_with_intrinsics(kpts1.double(), K1, "K1")
-        elif hw0 is not None and hw1 is not None:
-            kind = "image"
-            n0 = normalize_with_image_size(kpts0.double(), _as_hw(hw0, b, "hw0", kpts0.device))
-            n1 = normalize_with_image_size(kpts1.double(), _as_hw(hw1, b, "hw1", kpts0.device))
-        else:
-            raise ValueError(
-                "LMCRefiner needs intrinsics K0/K1 (B, 3, 3) or image sizes hw0/hw1 as (H, W) "
-                f"to normalise pixel coordinates; this model expects {self.normalization!r}"
-            )
+        n0, n1, kind = normalize_pixels(kpts0, kpts1, K0, K1, hw0, hw1, self.normalization)
         if kind != self.normalization:
             warnings.warn(
                 f"this LMCRefiner was trained with {self.normalization!r} normalisation but got "
@@ -266,12 +267,14 @@ class LMCRefiner(nn.Module):
             ratio, mutual, match_scores: side information :math:`(B, N)` for weights trained
                 with it (``refiner.net.conf["side_info"]``; :mod:`lmc_kornia.model.side`):
                 Lowe's ``d1/d2`` and the mutual flag of descriptor matching, or a learned
-                matcher's confidence in [0, 1]. Coordinates-only weights ignore them.
+                matcher's confidence in [0, 1]. Coordinates-only weights ignore them. With
+                ``prefilter="mutual"`` only the rows with ``mutual`` 1 are scored.
 
         Returns:
-            :math:`(B, N)` logits (0 on padding). Any N >= 1 works: with fewer than
-            ``knn + 1`` matches every match is a neighbour of every other, with fewer than
-            ``k_e`` the graph keeps as many eigenpairs as matches; N = 0 gives :math:`(B, 0)`.
+            :math:`(B, N)` logits (0 on padding, -10 on rows the pre-filter dropped). Any N >= 1
+            works: with fewer than ``knn + 1`` matches every match is a neighbour of every
+            other, with fewer than ``k_e`` the graph keeps as many eigenpairs as matches; N = 0
+            gives :math:`(B, 0)`.
         """
         for name, k in (("kpts0", kpts0), ("kpts1", kpts1)):
             if not isinstance(k, Tensor) or k.dim() != 3 or k.shape[-1] != 2:
@@ -299,12 +302,42 @@ class LMCRefiner(nn.Module):
             )
         given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
         side = side_tensor(self.net.conf["side_info"], given, xs, m)
-        inputs = [t for t in (kpts0, kpts1, image_feats, geom_feats) if isinstance(t, Tensor)]
-        if self.training or any(t.requires_grad for t in inputs):
+        keep = prefilter_mask(self.prefilter, given, m)
+        grad = any(t.requires_grad for t in (kpts0, kpts1, image_feats, geom_feats) if isinstance(t, Tensor))
+        if keep is m:
+            return self._logits(xs, mask, image_feats, geom_feats, side, grad)
+        # the pre-filter's rows only, packed: the graph and the network see fewer matches
+        idx, packed = pack_rows(keep)
+        out = torch.where(m, PREFILTERED_LOGIT, 0.0).to(xs.dtype)
+        if idx.shape[1] == 0:
+            return out
+
+        def take(t: Tensor | None) -> Tensor | None:
+            if t is None:
+                return None
+            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1])) * packed[..., None]  # padding 0
+
+        logits = self._logits(take(xs), packed, take(image_feats), take(geom_feats), take(side), grad)
+        rows = torch.arange(len(idx), device=idx.device)[:, None].expand_as(idx)
+        return out.index_put((rows[packed], idx[packed]), logits[packed].to(out.dtype))
+
+    def _logits(
+        self,
+        xs: Tensor,
+        mask: Tensor | None,
+        image_feats: Tensor | None,
+        geom_feats: Tensor | None,
+        side: Tensor | None,
+        grad: bool,
+    ) -> Tensor:
+        """The network's logits :math:`(B, N)`, in onnxruntime where the backend and inputs allow."""
+        if self.training or grad:
             return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
         # inference (eval mode, inputs without gradients): no autograd graph is kept; at
         # N = 20000 that is the difference between 0.4 and 2.7 GB of peak memory
         with torch.no_grad():
+            if self._onnx is not None and self._onnx.supports(xs):
+                return self._onnx(xs, mask, image_feats=image_feats, geom_feats=geom_feats, side=side)
             return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
 
     def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
@@ -319,7 +352,8 @@ class LMCRefiner(nn.Module):
             ``(xs, knn_idx, eigvals, eigvecs, *extra)`` with batch 1, in the order of
             :func:`~lmc_kornia.model.export.extra_inputs`: what the exported program (ONNX,
             ``torch.export``) takes. The coordinate normalisation, the kNN query and the
-            eigen-solve run here, in Python; only the network runs in the exported graph.
+            eigen-solve run here, in Python; only the network runs in the exported graph. Every
+            row is given: with ``prefilter="mutual"``, drop the rows with ``mutual`` 0 first.
 
         Raises:
             ValueError: more than one pair, at most ``knn`` matches, or a bad input (as :meth:`forward`).
@@ -409,36 +443,9 @@ class LMCRefiner(nn.Module):
             return out
         if bool((bidx < 0).any()):
             raise ValueError("batch_indexes must be >= 0")
-        b = int(bidx.max()) + 1
-        # the items that have matches, in order: a batch of a few large ids pads only those
-        ids, bidx = torch.unique(bidx, sorted=True, return_inverse=True)
-        counts = torch.bincount(bidx)
-        per_item: dict[str, Any] = {}
-        for key in ("K0", "K1", "hw0", "hw1"):
-            v = data.get(key)
-            rows = v.shape[0] if isinstance(v, Tensor) and v.dim() == (3 if key[0] == "K" else 2) else None
-            if rows is not None and rows not in (1, b):
-                empty = sorted(set(range(b)) - set(ids.tolist()))
-                gap = f" (items {empty[:10]} have no matches)" if empty else ""
-                raise ValueError(
-                    f"{key} has {rows} rows but batch_indexes run 0..{b - 1}{gap}: give one row per item "
-                    f"(B = {b}) or a single one for all"
-                )
-            per_item[key] = v[ids.to(v.device)] if rows == b and rows > 1 else v
-        b = len(ids)
-        n = int(counts.max())
-        order = torch.argsort(bidx, stable=True)
-        starts = torch.cumsum(counts, 0) - counts
-        pos = torch.empty_like(bidx)
-        pos[order] = torch.arange(nc, device=k0.device) - starts[bidx[order]]
-        mask = torch.zeros(b, n, dtype=torch.bool, device=k0.device)
-        mask[bidx, pos] = True
-
-        def pad(x: Tensor) -> Tensor:
-            p = x.new_zeros((b, n) + tuple(x.shape[1:]))
-            p[bidx, pos] = x
-            return p
-
+        layout = FlatLayout.of(bidx)
+        per_item = layout.per_item(data, ("K0", "K1", "hw0", "hw1"))
+        pad = layout.pad
         feats = {}
         for key in ("image_feats", "geom_feats", *SIDE_CHANNELS):
             if data.get(key) is not None:
@@ -450,14 +457,14 @@ class LMCRefiner(nn.Module):
         logits = self.score(
             pad(k0),
             pad(k1),
-            mask,
+            layout.mask,
             K0=per_item["K0"],
             K1=per_item["K1"],
             hw0=per_item["hw0"],
             hw1=per_item["hw1"],
             **feats,
         )
-        flat = logits[bidx, pos].to(k0.dtype)  # the input's floating dtype, as kornia's modules
+        flat = layout.unpad(logits).to(k0.dtype)  # the input's floating dtype, as kornia's modules
         probs = self.probabilities(flat)
         out["inlier_logits"] = flat
         out["inlier_probs"] = probs

@@ -9,7 +9,9 @@ Stages:
    mismatch-removal benchmark with per-match labels), ``detrac``/``pairs``/``scenes`` (caches of
    ``python -m lmc_kornia.prepare``), ``yfcc``/``sun3d`` (OANet dumps)).
 2. **features** (``features=sift|kornia_sift|disk``) and **matching** (``matching.matcher=nn``
-   as the reference, ``mnn``, ``snn``), for ``pairs_file`` only; both cached in HDF5 under
+   as the reference, ``mnn``, ``snn``, or ``lightglue`` after ``features=disk``: its confidences
+   become the records' ``match_scores``, ``matching.filter_threshold`` its threshold), for
+   ``pairs_file`` only; both cached in HDF5 under
    ``cache_dir`` (:class:`~lmc_kornia.evaluation.stage_cache.StageCache`), so a second run (a new
    pruner, another estimator) reuses them; ``results.json`` reports what was computed and read.
 3. **pruners** (``pruners=[none,ratio,lmf,lmcnet]``, :mod:`lmc_kornia.twoview.pruners`): ``none``,
@@ -57,7 +59,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.cli.entry_points import user_errors
-from lmc_kornia.data.jobs import parse_shard
+from lmc_kornia.data.pipeline.jobs import parse_shard
 from lmc_kornia.evaluation.records import dataset_records, pairs_file_records
 from lmc_kornia.evaluation.report import (
     finite_json,
@@ -117,7 +119,9 @@ def build_pruners(cfg: DictConfig, pose: PairPose) -> dict[str, Pruner]:
                 raise ValueError(
                     "pruner 'lmcnet' needs checkpoint=<name or path> (e.g. pose-v2 or a run's lmc_refiner.pt)"
                 )
-            out[name] = LMCNetPruner(cfg.checkpoint, cfg.lmcnet_threshold, cfg.pseudo_focal, cfg.device)
+            out[name] = LMCNetPruner(
+                cfg.checkpoint, cfg.lmcnet_threshold, cfg.pseudo_focal, cfg.device, cfg.lmcnet_prefilter
+            )
         elif name == "ratio":
             out[name] = RatioTest(cfg.ratio.threshold)
         elif name == "adalam":
@@ -207,6 +211,11 @@ def check_config(cfg: DictConfig) -> None:
         if cfg.matching.matcher not in MATCHERS:
             raise ValueError(
                 f"matching.matcher must be one of {list(MATCHERS)}, got {cfg.matching.matcher!r}"
+            )
+        if cfg.matching.matcher == "lightglue" and cfg.features.detector != "disk":
+            raise ValueError(
+                "matching.matcher=lightglue is DISK's LightGlue: it needs features=disk "
+                f"(features.weights=<disk-depth-save.pth>), got features.detector={cfg.features.detector!r}"
             )
     out = Path(cfg.output_dir)
     try:

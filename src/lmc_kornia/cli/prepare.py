@@ -2,8 +2,8 @@ r"""``python -m lmc_kornia.prepare`` (or ``lmc-prepare``): a data source → the
 
 Images → local features (OpenCV SIFT 2000 as the reference, ``features.detector=...``) → plain
 nearest-neighbour putatives → labels → one group per pair in ``output``
-(:mod:`lmc_kornia.data.cache`). ``source=<name>`` picks the data source
-(``conf/source/<name>.yaml``, the classes of :mod:`lmc_kornia.data.sources`):
+(:mod:`lmc_kornia.data.pipeline.cache`). ``source=<name>`` picks the data source
+(``conf/source/<name>.yaml``, the classes of :mod:`lmc_kornia.data.datasets.sources`):
 
 - ``detrac`` (UA-DETRAC boxes), ``davis`` (DAVIS masks): dynamic scenes;
 - ``pairs`` (a SuperGlue-style pairs file), ``oanet_raw`` (the raw OANet releases),
@@ -13,7 +13,7 @@ nearest-neighbour putatives → labels → one group per pair in ``output``
 
 The run is resumable (the same command computes only what is missing; settings that differ from
 the cache's are refused) and survives Ctrl-C, SIGTERM (exit status 143) and SIGKILL between
-pairs (see :mod:`lmc_kornia.data.build`). ``shard=i/n`` prepares one part of the jobs into its
+pairs (see :mod:`lmc_kornia.data.pipeline.build`). ``shard=i/n`` prepares one part of the jobs into its
 own cache, ``merge=[...]`` joins such caches.
 
 Examples::
@@ -39,9 +39,9 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.cli.entry_points import user_errors
-from lmc_kornia.data.build import build_cache
-from lmc_kornia.data.cache import merge_caches
-from lmc_kornia.data.jobs import Terminated, parse_shard
+from lmc_kornia.data.pipeline.build import build_cache
+from lmc_kornia.data.pipeline.cache import merge_caches
+from lmc_kornia.data.pipeline.jobs import Terminated, parse_shard
 from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 from lmc_kornia.twoview.features import DETECTORS
 

@@ -1,5 +1,9 @@
 """Data for LMCNet: synthetic pairs (the default), OANet dumps, prepared caches, padded batching.
 
+Two subpackages: :mod:`~lmc_kornia.data.datasets` (one module per format, with its reader, its
+labels and its ``prepare`` source) and :mod:`~lmc_kornia.data.pipeline` (the ``Source``
+protocol, prepare's jobs and caches, the DataModules' machinery, batching).
+
 The names below load on first use (PEP 562), so that a reader of one format (``data.colmap``,
 ``data.cache``, :func:`lmc_kornia.hloc.read_cameras`) does not import Lightning, which the
 DataModules need.
@@ -12,16 +16,16 @@ from typing import Any
 
 #: public name -> the module of this package that defines it
 _EXPORTS = {
-    "MismatchDataModule": "mismatch",
-    "MismatchPairs": "mismatch",
-    "OANetDataModule": "oanet",
-    "OANetPairs": "oanet",
-    "PreparedDataModule": "prepared",
-    "PreparedPairs": "prepared",
-    "SyntheticConfig": "synthetic",
-    "SyntheticDataModule": "synthetic",
-    "pad_collate": "collate",
-    "sample_pair": "synthetic",
+    "MismatchDataModule": "datasets.mismatch",
+    "MismatchPairs": "datasets.mismatch",
+    "OANetDataModule": "datasets.oanet",
+    "OANetPairs": "datasets.oanet",
+    "PreparedDataModule": "pipeline.prepared",
+    "PreparedPairs": "pipeline.prepared",
+    "SyntheticConfig": "datasets.synthetic",
+    "SyntheticDataModule": "datasets.synthetic",
+    "pad_collate": "pipeline.collate",
+    "sample_pair": "datasets.synthetic",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -67,7 +67,7 @@ def pairs_file_records(
                 raise FileNotFoundError(f"image not found: {p} (pair {e.name} of {pairs_file})")
         a0, hw0, key0 = cache.attributes(e.image0)
         a1, hw1, key1 = cache.attributes(e.image1)
-        m = cache.matches(key0, key1, a0, a1)
+        m = cache.matches(key0, key1, a0, a1, hw0, hw1)
         put = putatives(a0, a1, m)
         px = put["pixels"].astype(np.float64)
         idx = torch.from_numpy(m["idx"])
@@ -95,6 +95,7 @@ def pairs_file_records(
                 "size1": a1["size"][idx[:, 1]].numpy(),
                 "image0": str(e.image0),
                 "image1": str(e.image1),
+                **({"match_scores": put["match_scores"]} if "match_scores" in put else {}),
             }
         )
     return records

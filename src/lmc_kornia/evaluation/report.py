@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lmc_kornia.data.jobs import partition_gaps
+from lmc_kornia.data.pipeline.jobs import partition_gaps
 from lmc_kornia.files import atomic_path
 from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import PairPose, calibrated

@@ -7,7 +7,7 @@ file's bytes, with ``xy``, ``response``, ``size``, ``angle``, ``desc`` and the i
 detector or matcher never reads these results, and a run with a new pruner or estimator reuses
 them; keyed by content, a cached result is never reused for another image of the same name
 (another folder, a file changed in place). Groups are written with the cache protocol of
-:mod:`lmc_kornia.data.cache` (temporary name, rename): an interrupted run leaves none
+:mod:`lmc_kornia.data.pipeline.cache` (temporary name, rename): an interrupted run leaves none
 half-written. Several processes may share a ``cache_dir`` (the shards of ``shard=i/n`` run side by
 side, a user reading the cache): HDF5 locks a file while one of them has it open, and the others
 wait for the lock (:func:`open_locked`) instead of failing.
@@ -27,10 +27,13 @@ import h5py
 import numpy as np
 import torch
 
-from lmc_kornia.data.cache import drop_partial, is_lock_error, write_group
+from lmc_kornia.data.pipeline.cache import drop_partial, is_lock_error, write_group
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.io import read_gray
-from lmc_kornia.twoview.matching import match_attributes
+from lmc_kornia.twoview.matching import lightglue_matches, match_attributes
+
+#: matching settings only LightGlue reads (left out of the other matchers' cache hashes)
+_LIGHTGLUE_KEYS = ("filter_threshold", "lightglue_weights")
 
 #: how long a process waits for another one's lock on a cache file before giving up (s)
 LOCK_TIMEOUT_S = 60.0
@@ -74,7 +77,8 @@ class StageCache:
 
     Args:
         cache_dir: the folder; features: ``detector``, ``num_features``, ``contrast_threshold``,
-            ``weights``, ``resize_max``; matching: ``matcher``, ``ratio``.
+            ``weights``, ``resize_max``; matching: ``matcher``, ``ratio`` (LightGlue:
+            ``filter_threshold``, ``lightglue_weights``).
 
     ``stats`` counts what was computed and what was read, ``time_ms`` the time spent computing,
     per stage.
@@ -82,6 +86,9 @@ class StageCache:
 
     def __init__(self, cache_dir: str | Path, features: dict[str, Any], matching: dict[str, Any]) -> None:
         self.features, self.matching = dict(features), dict(matching)
+        if self.matching.get("matcher") != "lightglue":
+            for key in _LIGHTGLUE_KEYS:
+                self.matching.pop(key, None)
         fh = settings_hash(self.features)
         mh = settings_hash({"features": fh, **self.matching})
         root = Path(cache_dir)
@@ -137,12 +144,28 @@ class StageCache:
         return {k: torch.from_numpy(v) for k, v in data.items()}, hw, key
 
     def matches(
-        self, key0: str, key1: str, a0: dict[str, torch.Tensor], a1: dict[str, torch.Tensor]
+        self,
+        key0: str,
+        key1: str,
+        a0: dict[str, torch.Tensor],
+        a1: dict[str, torch.Tensor],
+        hw0: np.ndarray | None = None,
+        hw1: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """The putative matches of the images with feature keys ``key0``, ``key1`` (cached)."""
-        return self._cached(
-            self.match_path,
-            f"{key0}_{key1}",
-            "matches",
-            lambda: match_attributes(a0, a1, self.matching["matcher"], self.matching["ratio"]),
-        )
+        """The putative matches of the images with feature keys ``key0``, ``key1`` (cached);
+        LightGlue also needs the image sizes ``(H, W)``."""
+        m = self.matching
+        if m["matcher"] == "lightglue":
+            if hw0 is None or hw1 is None:
+                raise ValueError("matcher 'lightglue' needs the image sizes hw0, hw1")
+
+            def compute() -> dict[str, np.ndarray]:
+                return lightglue_matches(
+                    a0, a1, hw0, hw1, m.get("filter_threshold", 0.1), m.get("lightglue_weights")
+                )
+        else:
+
+            def compute() -> dict[str, np.ndarray]:
+                return match_attributes(a0, a1, m["matcher"], m["ratio"])
+
+        return self._cached(self.match_path, f"{key0}_{key1}", "matches", compute)

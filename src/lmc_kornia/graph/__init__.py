@@ -18,24 +18,14 @@ The graph follows the authors' implementation exactly (their ``small_min`` graph
 5. ``L = diag(Â1) − Â`` (``laplacian="reference"``) or the textbook ``I − Â``
    (``laplacian="normalized"``).
 
-No library computes the smallest eigenpairs of many sparse Laplacians at once on CPU and
-CUDA, so this module implements a batched Chebyshev-filtered subspace iteration (Zhou,
-Saad, Tiago & Chelikowsky, J. Comput. Phys. 2006) on a block-diagonal sparse matrix: its
-cost is linear in N (sparse products with an ``N x p`` block), unlike a dense ``eigh``.
-What makes it fast: a 10-step Lanczos estimate of ``λ_max`` (Gershgorin overestimates it by
-~50 %, which would widen the damped interval), one fused sparse ``addmm`` per polynomial
-degree on a CSR matrix with int32 indices and its diagonal stored, the filter in float32,
-and a Rayleigh-Ritz step that whitens the block with its Gram matrix instead of a QR.
-Small graphs (a few hundred nodes) take the dense ``torch.linalg.eigh`` path, which is then
-faster. ``scipy.sparse.linalg.eigsh`` (the reference's way) is available as
-``method="scipy"`` for comparison; see ``benchmarks/`` for the measurements.
-
 Modules: :mod:`~lmc_kornia.graph.knn` (step 1), :mod:`~lmc_kornia.graph.laplacian` (steps
-2-5), :mod:`~lmc_kornia.graph.eigensolver` (the eigenpairs), :mod:`~lmc_kornia.graph.smoothing`
-(Proposition 1).
+2-5), :mod:`~lmc_kornia.graph.eigensolver` (the eigenpairs: dense, scipy, or the batched
+Chebyshev subspace iteration of :mod:`~lmc_kornia.graph.chebyshev`),
+:mod:`~lmc_kornia.graph.smoothing` (Proposition 1).
 """
 
-from lmc_kornia.graph.eigensolver import EigMethod, lanczos_upper_bound, laplacian_eigenpairs, laplacian_eigs
+from lmc_kornia.graph.chebyshev import lanczos_upper_bound
+from lmc_kornia.graph.eigensolver import EigMethod, laplacian_eigenpairs, laplacian_eigs
 from lmc_kornia.graph.knn import KNN_BACKEND, knn_graph
 from lmc_kornia.graph.laplacian import GraphLaplacian, LaplacianKind, graph_laplacian, solver_dtype
 from lmc_kornia.graph.smoothing import filter_gain, solve_smooth, spectral_smooth

@@ -18,13 +18,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lmc_kornia.graph import GraphLaplacian, filter_gain, solve_smooth
+from lmc_kornia.model.norms import MaskedBatchNorm, instance_batch_norm, instance_norm, instance_norm_affine
 from lmc_kornia.model.ops import (
     Conv1x1,
-    MaskedBatchNorm,
     full_precision,
-    instance_batch_norm,
-    instance_norm,
-    instance_norm_affine,
     pointwise,
     widen,
 )

@@ -35,7 +35,8 @@ from lmc_kornia.checks import (
 )
 from lmc_kornia.graph import graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.layers import ContextNorm, LMCBlock, Smoother
-from lmc_kornia.model.ops import Conv1x1, MaskedBatchNorm, full_precision, widen
+from lmc_kornia.model.norms import MaskedBatchNorm
+from lmc_kornia.model.ops import Conv1x1, full_precision, widen
 from lmc_kornia.model.side import check_side_info
 
 

@@ -10,6 +10,8 @@ A model only works on the normalisation it was trained with; its checkpoint reco
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -43,3 +45,55 @@ def normalize_with_image_size(points: Tensor, hw: Tensor) -> Tensor:
     w = hw[:, 1].to(points.dtype)
     scale = torch.stack([2.0 / (w - 1), 2.0 / (h - 1)], -1)[:, None]
     return points * scale - 1.0
+
+
+def _as_hw(hw: Any, b: int, name: str, device: torch.device) -> Tensor:
+    t = torch.as_tensor(hw, dtype=torch.float64, device=device)
+    if t.shape in ((2,), (1, 2)):
+        t = t.expand(b, 2)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} has NaN or Inf image sizes: {t.tolist()}")
+    if t.shape != (b, 2):
+        raise ValueError(f"{name} must be (H, W) or (B, 2) image sizes as (H, W), got shape {tuple(t.shape)}")
+    return t
+
+
+def normalize_pixels(
+    kpts0: Tensor,
+    kpts1: Tensor,
+    K0: Any = None,
+    K1: Any = None,
+    hw0: Any = None,
+    hw1: Any = None,
+    expected: str = "intrinsics",
+) -> tuple[Tensor, Tensor, str]:
+    """Both images' pixels :math:`(B, N, 2)` normalised in float64 and the kind used.
+
+    ``K0``/``K1`` :math:`(B, 3, 3)` or :math:`(3, 3)` give ``"intrinsics"``, else ``hw0``/``hw1``
+    (``(H, W)`` or :math:`(B, 2)`) give ``"image"``.
+
+    Raises:
+        ValueError: only one of ``K0``/``K1``, neither intrinsics nor image sizes (the message
+            names ``expected``, the weight's kind), or a bad matrix or size.
+    """
+    b = kpts0.shape[0]
+    if (K0 is None) != (K1 is None):
+        raise ValueError("give both K0 and K1 or neither")
+    if K0 is not None and K1 is not None:
+        kind = "intrinsics"
+        K0 = torch.as_tensor(K0, dtype=torch.float64, device=kpts0.device)
+        K1 = torch.as_tensor(K1, dtype=torch.float64, device=kpts0.device)
+        K0 = K0.expand(b, 3, 3) if K0.shape in ((3, 3), (1, 3, 3)) else K0
+        K1 = K1.expand(b, 3, 3) if K1.shape in ((3, 3), (1, 3, 3)) else K1
+        n0 = normalize_with_intrinsics(kpts0.double(), K0, "K0")
+        n1 = normalize_with_intrinsics(kpts1.double(), K1, "K1")
+    elif hw0 is not None and hw1 is not None:
+        kind = "image"
+        n0 = normalize_with_image_size(kpts0.double(), _as_hw(hw0, b, "hw0", kpts0.device))
+        n1 = normalize_with_image_size(kpts1.double(), _as_hw(hw1, b, "hw1", kpts0.device))
+    else:
+        raise ValueError(
+            "LMCRefiner needs intrinsics K0/K1 (B, 3, 3) or image sizes hw0/hw1 as (H, W) "
+            f"to normalise pixel coordinates; this model expects {expected!r}"
+        )
+    return n0, n1, kind

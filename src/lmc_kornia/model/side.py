@@ -116,6 +116,45 @@ def side_tensor(
     return torch.stack(cols + flags, -1)
 
 
+#: the pre-filters of :func:`prefilter_mask`; ``"auto"``: ``"mutual"`` for weights that read the
+#: mutual flag (selected on the validation scenes: docs/regimes_eval.md), else ``"none"``
+PREFILTERS = ("auto", "none", "mutual")
+#: the logit of a match the pre-filter drops (the probabilities' clip: sigmoid(-10) = 4.5e-5)
+PREFILTERED_LOGIT = -10.0
+
+
+def resolve_prefilter(prefilter: str, side_info: Sequence[str]) -> str:
+    """``"none"`` or ``"mutual"``: ``prefilter`` with ``"auto"`` resolved for a weight's ``side_info``."""
+    if prefilter not in PREFILTERS:
+        raise ValueError(f"prefilter must be one of {PREFILTERS}, got {prefilter!r}")
+    if prefilter == "auto":
+        return "mutual" if "mutual" in side_info else "none"
+    if prefilter == "mutual" and "mutual" not in side_info:
+        raise ValueError(
+            "prefilter='mutual' needs a weight that reads the mutual flag (side_info with 'mutual'); "
+            f"this one reads {list(side_info) or 'coordinates only'}"
+        )
+    return prefilter
+
+
+def prefilter_mask(prefilter: str, given: Mapping[str, Tensor | None], mask: Tensor) -> Tensor:
+    """The rows the network scores :math:`(B, N)`: ``mask & (mutual > 0.5)`` for descriptor
+    matching (``given`` has ``mutual`` and no ``match_scores``) with ``prefilter="mutual"``,
+    else ``mask``.
+
+    Why: a kNN graph over raw nearest-neighbour putatives (5-20 % inliers) is mostly outliers'
+    neighbourhoods; the network scores the mutual subset of the same putatives better than all
+    of them, and in half the time (docs/regimes_eval.md, docs/speed.md). A learned matcher's
+    matches (``match_scores`` given) are not filtered: its non-mutual matches are often right
+    (after DISK + LightGlue the filter cost 3-6 points of AUC@10). The dropped rows get
+    :data:`PREFILTERED_LOGIT`.
+    """
+    mutual = given.get("mutual")
+    if prefilter == "none" or mutual is None or given.get("match_scores") is not None:
+        return mask
+    return mask & (mutual.to(mask.device) > 0.5)
+
+
 def descriptor_cues(desc0: Tensor, desc1: Tensor, idxs: Tensor) -> tuple[Tensor, Tensor]:
     """``ratio`` and ``mutual`` :math:`(M,)` of matches ``idxs`` :math:`(M, 2)` between descriptors.
 

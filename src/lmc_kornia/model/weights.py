@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import pickle
 import zipfile
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -92,3 +93,40 @@ def load_checkpoint_file(path: str | os.PathLike, map_location: str | torch.devi
                 "corrupt; copy or save it again"
             ) from err
         raise ValueError(f"{path}: not a PyTorch checkpoint ({type(err).__name__}: {err})") from err
+
+
+def check_checkpoint(ckpt: Any, source: str) -> None:
+    """Refuse, naming ``source``, what is not a refiner weight of our format or the authors'.
+
+    Checked before anything is built from ``ckpt``, so a bad file fails with its name, not deep
+    inside ``load_state_dict``.
+
+    Raises:
+        ValueError: not a dict, a Lightning training checkpoint, missing ``config``/``state_dict``,
+            a ``config`` without a ``model`` dict, NaN/Inf weights, or a newer format version.
+    """
+    if not isinstance(ckpt, Mapping):
+        raise ValueError(f"{source}: a checkpoint must be a dict, got {type(ckpt).__name__}")
+    if "pytorch-lightning_version" in ckpt:
+        raise ValueError(
+            f"{source}: a Lightning training checkpoint (to resume training with ckpt_path=), not "
+            "a refiner weight: load the run's lmc_refiner.pt, written beside its checkpoints/ "
+            "folder with the tuned threshold"
+        )
+    if "network_state_dict" in ckpt:  # the authors' format: LMCNet.from_official_checkpoint checks it
+        return
+    if not {"config", "state_dict"} <= set(ckpt):
+        raise ValueError(f"{source}: not an lmc_kornia checkpoint (needs 'config' and 'state_dict' keys)")
+    cfg = ckpt["config"]
+    if not isinstance(cfg, Mapping) or not isinstance(cfg.get("model", {}), Mapping):
+        raise ValueError(f"{source}: the checkpoint's 'config' must be a dict with a 'model' dict")
+    bad = [k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and not bool(v.isfinite().all())]
+    if bad:
+        raise ValueError(
+            f"{source}: {len(bad)} weight tensor(s) hold NaN or Inf values (e.g. {bad[0]}): a "
+            "diverged or corrupt training run; use another checkpoint"
+        )
+    if int(cfg.get("format_version", FORMAT_VERSION)) > FORMAT_VERSION:
+        raise ValueError(
+            f"{source}: checkpoint format {cfg['format_version']} is newer than {FORMAT_VERSION}"
+        )

@@ -87,7 +87,7 @@ def geometric_loss(
         xs: :math:`(B, N, 4)` correspondences in normalised camera coordinates.
         virtual: :math:`(B, V, 4)` ground-truth virtual correspondences (a 20 x 20 grid in both
             images corrected onto the true epipolar geometry, see
-            :func:`lmc_kornia.data.synthetic.virtual_correspondences`).
+            :func:`lmc_kornia.data.datasets.synthetic.virtual_correspondences`).
         clamp: upper clamp of each squared distance (0.1).
         mask: :math:`(B, N)` real rows.
 

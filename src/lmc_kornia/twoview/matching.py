@@ -1,9 +1,12 @@
-"""Putative matches between two images' local features: kornia's descriptor matchers.
+"""Putative matches between two images' local features: kornia's descriptor matchers and LightGlue.
 
 The putatives are, as the reference, the plain nearest neighbour of every image-0 keypoint
 (``matcher="nn"``), or its mutual (``"mnn"``) or Lowe-ratio (``"snn"``, ``ratio``) subsets; each
 putative carries its Lowe ratio (best / second-best descriptor distance) and whether it is a
 mutual nearest neighbour, which the ``ratio``, ``mutual`` and ``adalam`` pruners read.
+``"lightglue"``: kornia's ``LightGlue`` (DISK variant, the authors' local weights through
+:func:`lmc_kornia.adapters.disk_lightglue`) on DISK features, with its confidence as
+``match_scores`` (the ratio and mutual flag of each of its matches from the descriptors too).
 """
 
 from __future__ import annotations
@@ -18,7 +21,71 @@ from torch import Tensor
 from lmc_kornia.model.features import features_for_matches
 from lmc_kornia.twoview.features import detect
 
-MATCHERS = ("nn", "mnn", "snn")
+MATCHERS = ("nn", "mnn", "snn", "lightglue")
+_LIGHTGLUE: dict[tuple[str | None, float], Any] = {}
+
+
+def _lightglue(weights_dir: str | None, filter_threshold: float) -> Any:
+    """kornia's DISK-LightGlue with local weights (cached per folder and threshold)."""
+    key = (weights_dir, float(filter_threshold))
+    if key not in _LIGHTGLUE:
+        from lmc_kornia.adapters import disk_lightglue
+
+        _LIGHTGLUE[key] = disk_lightglue(weights_dir, filter_threshold)[1]
+    return _LIGHTGLUE[key]
+
+
+def lightglue_matches(
+    attr0: dict[str, Tensor],
+    attr1: dict[str, Tensor],
+    hw0: Any,
+    hw1: Any,
+    filter_threshold: float = 0.1,
+    weights_dir: str | None = None,
+) -> dict[str, np.ndarray]:
+    """LightGlue's matches of two DISK attribute dicts (images ``(H, W)`` ``hw0``, ``hw1``).
+
+    Returns:
+        ``idx`` (n, 2), ``match_scores`` (n,) LightGlue's confidences, ``ratio`` (n,) and
+        ``mutual`` (n,) bool of each match from the descriptors, ``dist`` (n,) descriptor distance.
+    """
+    from lmc_kornia.model.side import descriptor_cues
+
+    if not 0.0 <= float(filter_threshold) <= 1.0:
+        raise ValueError(f"LightGlue's filter_threshold must be in [0, 1], got {filter_threshold}")
+    d0, d1 = attr0["desc"].float(), attr1["desc"].float()
+    if len(d0) < 1 or len(d1) < 2:
+        return {
+            "idx": np.zeros((0, 2), np.int64),
+            "match_scores": np.zeros(0),
+            "ratio": np.zeros(0),
+            "mutual": np.zeros(0, bool),
+            "dist": np.zeros(0),
+        }
+    feats = []
+    for attr, d, hw in ((attr0, d0, hw0), (attr1, d1, hw1)):
+        h, w = (float(v) for v in np.asarray(hw).reshape(2))
+        size = torch.tensor([[w, h]])  # LightGlue's order (W, H)
+        feats.append(
+            {
+                "keypoints": attr["xy"].float()[None],
+                "descriptors": d[None],
+                "image_size": size,
+            }
+        )
+    with torch.inference_mode():
+        out = _lightglue(weights_dir, filter_threshold)({"image0": feats[0], "image1": feats[1]})
+    idx = out["matches"][0].long()
+    scores = out["scores"][0].float().clamp(0.0, 1.0)
+    ratio, mutual = descriptor_cues(d0, d1, idx)
+    dist = torch.linalg.vector_norm(d0[idx[:, 0]] - d1[idx[:, 1]], dim=-1)
+    return {
+        "idx": idx.numpy().astype(np.int64),
+        "match_scores": scores.numpy().astype(np.float64),
+        "ratio": ratio.numpy().astype(np.float64),
+        "mutual": mutual.numpy() > 0,
+        "dist": dist.numpy().astype(np.float64),
+    }
 
 
 def match_attributes(
@@ -32,6 +99,8 @@ def match_attributes(
     """
     if matcher not in MATCHERS:
         raise ValueError(f"unknown matcher {matcher!r}; known: {list(MATCHERS)}")
+    if matcher == "lightglue":
+        raise ValueError("matcher 'lightglue' needs the image sizes: call lightglue_matches")
     d0, d1 = attr0["desc"].float(), attr1["desc"].float()
     if len(d0) < 1 or len(d1) < 2:
         return {
@@ -77,7 +146,8 @@ def putatives(
     attr0: dict[str, Tensor], attr1: dict[str, Tensor], matches: dict[str, np.ndarray]
 ) -> dict[str, np.ndarray]:
     """Pixels and LMCNet-F features of matches: ``pixels`` (n, 4), ``image_feats`` (n, 134),
-    ``geom_feats`` (n, 2) and the per-match ``ratio``/``mutual`` of :func:`match_attributes`."""
+    ``geom_feats`` (n, 2) and the per-match ``ratio``/``mutual`` (and LightGlue's
+    ``match_scores``) of :func:`match_attributes` / :func:`lightglue_matches`."""
     idx = torch.from_numpy(matches["idx"])
     if len(idx) == 0:
         return {
@@ -90,18 +160,22 @@ def putatives(
     i0, i1 = idx[:, 0], idx[:, 1]
     img_f, geo_f = features_for_matches(attr0, attr1, i0, i1)
     pixels = torch.cat([attr0["xy"][i0], attr1["xy"][i1]], 1)
-    return {
+    out = {
         "pixels": pixels.numpy(),
         "image_feats": img_f.numpy(),
         "geom_feats": geo_f.numpy(),
         "ratio": matches["ratio"],
         "mutual": matches["mutual"].astype(np.float32),
     }
+    if "match_scores" in matches:
+        out["match_scores"] = matches["match_scores"]
+    return out
 
 
 def detect_and_match(img0: np.ndarray, img1: np.ndarray, conf: dict[str, Any]) -> dict[str, np.ndarray]:
-    """:func:`detect` both images, :func:`match_attributes`, :func:`putatives` (``conf`` holds
-    ``detector``, ``num_features``, ``contrast_threshold``, ``matcher``, ``ratio``)."""
+    """:func:`detect` both images, :func:`match_attributes` (or :func:`lightglue_matches`),
+    :func:`putatives` (``conf`` holds ``detector``, ``num_features``, ``contrast_threshold``,
+    ``weights``, ``matcher``, ``ratio``, and for LightGlue ``filter_threshold``, ``lightglue_weights``)."""
     kw = {
         "detector": conf.get("detector", "opencv_sift"),
         "num_features": conf.get("num_features", 2000),
@@ -109,5 +183,16 @@ def detect_and_match(img0: np.ndarray, img1: np.ndarray, conf: dict[str, Any]) -
         "weights": conf.get("weights"),
     }
     a0, a1 = detect(img0, **kw), detect(img1, **kw)
-    m = match_attributes(a0, a1, conf.get("matcher", "nn"), conf.get("ratio", 0.8))
+    matcher = conf.get("matcher", "nn")
+    if matcher == "lightglue":
+        m = lightglue_matches(
+            a0,
+            a1,
+            img0.shape[:2],
+            img1.shape[:2],
+            conf.get("filter_threshold", 0.1),
+            conf.get("lightglue_weights"),
+        )
+    else:
+        m = match_attributes(a0, a1, matcher, conf.get("ratio", 0.8))
     return putatives(a0, a1, m)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.lmf import laplacian_motion_fitting
-from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
+from lmc_kornia.model.side import SIDE_CHANNELS, prefilter_mask, side_tensor
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import resolve_device
 from lmc_kornia.twoview.estimators import PairPose
@@ -270,13 +270,14 @@ class LMCNetPruner(Pruner):
         threshold: float | None = None,
         pseudo_focal: float | None = 1.0,
         device: Any = "cpu",
+        prefilter: str = "auto",
     ) -> None:
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
             raise ValueError(
                 f"lmcnet_threshold is on the inlier probability and must be in [0, 1], got {threshold}"
             )
         self.device = resolve_device(device)
-        self.refiner = LMCRefiner.from_pretrained(checkpoint).eval().to(self.device)
+        self.refiner = LMCRefiner.from_pretrained(checkpoint, prefilter=prefilter).eval().to(self.device)
         self.pseudo_focal = pseudo_focal
         self.threshold = self.refiner.threshold if threshold is None else threshold
         self.warned = False
@@ -326,9 +327,16 @@ class LMCNetPruner(Pruner):
             if k in rec
         }
         side = side_tensor(self.refiner.net.conf["side_info"], given, xs)
+        every = torch.ones(xs.shape[:2], dtype=torch.bool, device=dev)
+        keep = prefilter_mask(self.refiner.prefilter, given, every)[0]
+        out = torch.zeros(xs.shape[1], dtype=torch.bool)
+        if not bool(keep.any()):
+            return out.numpy()
+        rows = {k: v[:, keep] for k, v in {"xs": xs, "side": side, **feats}.items() if v is not None}
         with torch.no_grad():
-            logits = self.refiner.net(xs, **feats, side=side)
-        return (self.refiner.probabilities(logits) > self.threshold)[0].cpu().numpy()
+            logits = self.refiner.net(rows.pop("xs"), **rows)
+        out[keep.cpu()] = (self.refiner.probabilities(logits) > self.threshold)[0].cpu()
+        return out.numpy()
 
 
 #: the pruners by their ``pruners=[...]`` names

@@ -7,7 +7,7 @@ features: false           # LMCNet-F features (pose-sift models)
 batch_size: 8
 num_workers: 1
 max_rows: [256, 1024]     # a random subset of at most this many matches per pair, the cap drawn per batch
-mix: {}                   # inputs at every inlier ratio (lmc_kornia.data.mix.InlierMix; null: raw putatives)
+mix: {}                   # inputs at every inlier ratio (lmc_kornia.data.pipeline.mix.InlierMix; null: raw putatives)
 synthetic: null           # e.g. {size: 2000, mode: static, n_range: [256, 1024]} mixed into training
 seed: ${oc.select:seed,0}
 # eigenpairs of training batches computed in the data workers, with the model's graph settings

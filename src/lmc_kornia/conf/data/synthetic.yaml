@@ -1,4 +1,4 @@
-# Synthetic two-view pairs (lmc_kornia.data.synthetic): the embedded default, no download
+# Synthetic two-view pairs (lmc_kornia.data.datasets.synthetic): the embedded default, no download
 _target_: lmc_kornia.data.SyntheticDataModule
 batch_size: 8
 num_workers: 0

@@ -16,6 +16,8 @@ threshold: null           # null: the weight's
 pseudo_focal: 1.0         # K^{-1} weights without cameras: focal this x the long side
 batch_size: 8             # pairs per batched refiner call (the same verdicts as one by one, faster per pair)
 device: auto              # auto: CUDA when available, else cpu | cpu | cuda | cuda:<i>
+backend: torch            # torch | onnxruntime (the network exported once, run in onnxruntime on the CPU)
+prefilter: auto           # auto: mutual for weights that read the mutual flag | none | mutual
 
 hydra:
   run:

@@ -1,5 +1,5 @@
 # @package _global_
-# A COLMAP sparse model (cameras, images, points3D as .bin or .txt) and its images (lmc_kornia.data.colmap)
+# A COLMAP sparse model (cameras, images, points3D as .bin or .txt) and its images (lmc_kornia.data.datasets.colmap)
 sparse: null              # the sparse model folder, e.g. sparse/0
 images: null              # the image folder
 scene_name: null          # name in the pair names (default: the image folder's parent)
@@ -14,7 +14,7 @@ selection:
   min_tri_angle_deg: 1.0
   seed: 0
 source:
-  _target_: lmc_kornia.data.colmap.ColmapSource
+  _target_: lmc_kornia.data.datasets.colmap.ColmapSource
   sparse: ${sparse}
   images: ${images}
   scene_name: ${scene_name}

@@ -8,7 +8,7 @@ pairs_per_sequence: 1000
 seed: 0
 label_threshold_px: 5.0
 source:
-  _target_: lmc_kornia.data.oanet.OANetRawSource
+  _target_: lmc_kornia.data.datasets.oanet.OANetRawSource
   root: ${root}
   split: ${split}
   sequences: ${sequences}

@@ -1,5 +1,5 @@
 # @package _global_
-# Real posed scenes (images/ + cameras.json with K and T_cw per image), e.g. train_scenes (lmc_kornia.data.scenes)
+# Real posed scenes (images/ + cameras.json with K and T_cw per image), e.g. train_scenes (lmc_kornia.data.datasets.scenes)
 root: null                # a scene folder or a folder of scene folders
 scenes: null              # only these scenes (null: all)
 exclude_scenes: null      # leave these out (e.g. the validation scenes of a training cache)
@@ -12,7 +12,7 @@ selection:
   min_tri_angle_deg: 1.0  # ... and this median triangulation angle of its inliers
   seed: 0
 source:
-  _target_: lmc_kornia.data.scenes.ScenesSource
+  _target_: lmc_kornia.data.datasets.scenes.ScenesSource
   root: ${root}
   scenes: ${scenes}
   exclude_scenes: ${exclude_scenes}

@@ -23,7 +23,7 @@ point-to-epipolar-line distance under ``F = K1^{-T} [t]ₓ R K0^{-1}`` is below
 ``label_threshold_px``, else −1 (the evaluation's rule). Rejected pairs are recorded in the
 cache too (``/rejected``), so a resumed run does not match them again.
 
-:mod:`lmc_kornia.data.colmap` builds the same :class:`Scene` from a COLMAP sparse model and
+:mod:`lmc_kornia.data.datasets.colmap` builds the same :class:`Scene` from a COLMAP sparse model and
 selects candidates by covisibility.
 """
 

@@ -2,7 +2,7 @@
 
 Layout (``SCHEMA_VERSION`` in the root attribute ``schema_version``):
 
-- root attributes: ``source`` (which :mod:`~lmc_kornia.data.sources` source wrote it),
+- root attributes: ``source`` (which :mod:`~lmc_kornia.data.datasets.sources` source wrote it),
   ``normalization`` (``"intrinsics"``: coordinates ``K^{-1}``; ``"image"``: by the image size)
   and ``settings`` (JSON: the source's, the features' and the eigenpairs' settings; a run that
   would append with other settings is refused);
@@ -243,7 +243,7 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
     Returns:
         ``{"pairs": ..., "rejected": ...}`` counts added to ``output``.
     """
-    from lmc_kornia.data.jobs import sigterm_raises
+    from lmc_kornia.data.pipeline.jobs import sigterm_raises
 
     if not inputs:
         raise ValueError("merge needs at least one input cache")
@@ -291,7 +291,7 @@ def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]
 
 def _check_shards(inputs: list[str | Path], shards: list[Any]) -> None:
     """Refuse shards of ``prepare shard=i/n`` that are not the whole partition (each once)."""
-    from lmc_kornia.data.jobs import parse_shard, partition_gaps
+    from lmc_kornia.data.pipeline.jobs import parse_shard, partition_gaps
 
     given = [parse_shard(s) for s in shards if s is not None]
     if not given:

@@ -4,8 +4,8 @@ A COLMAP model (``cameras``, ``images``, ``points3D``, as ``.bin`` or ``.txt``; 
 "Output Format" documentation) gives every registered image its intrinsics, its world-to-camera
 pose ``[R(q) | t]`` (OpenCV axes) and the 3-D points it sees. That is how MegaDepth, a user's own
 reconstructions or any SfM output become training data: the model is read into a
-:class:`~lmc_kornia.data.scenes.Scene` and its pairs are made, labelled and selected as those of
-:mod:`lmc_kornia.data.scenes`, with one more rule first, the way MegaDepth-trained matchers pick
+:class:`~lmc_kornia.data.datasets.scenes.Scene` and its pairs are made, labelled and selected as those of
+:mod:`lmc_kornia.data.datasets.scenes`, with one more rule first, the way MegaDepth-trained matchers pick
 pairs: **covisibility**, the share of 3-D points two images see in common (over the smaller
 image's count) within ``selection.overlap`` (default 0.1-1).
 
@@ -29,7 +29,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from lmc_kornia.data.scenes import Scene, ScenesSource
+from lmc_kornia.data.datasets.scenes import Scene, ScenesSource
 
 #: COLMAP camera models: id -> (name, number of parameters)
 CAMERA_MODELS = {
@@ -350,7 +350,7 @@ class ColmapSource(ScenesSource):
     Args:
         sparse: the sparse model folder (e.g. ``sparse/0``); images: the image folder;
         name: the scene's name in pair names (default: the image folder's parent's name);
-        backend: of :func:`read_model`; the rest as :class:`~lmc_kornia.data.scenes.ScenesSource`.
+        backend: of :func:`read_model`; the rest as :class:`~lmc_kornia.data.datasets.scenes.ScenesSource`.
     """
 
     name = "colmap"

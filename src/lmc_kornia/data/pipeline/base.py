@@ -7,8 +7,8 @@ import signal
 import lightning as L
 from torch.utils.data import DataLoader, Dataset
 
-from lmc_kornia.data.collate import pad_collate
-from lmc_kornia.data.stream import ResumableStream
+from lmc_kornia.data.pipeline.collate import pad_collate
+from lmc_kornia.data.pipeline.stream import ResumableStream
 
 
 def worker_ignores_sigterm(worker_id: int) -> None:
@@ -34,7 +34,7 @@ def check_ints(**values: tuple[object, int]) -> None:
 class SplitDataModule(ResumableStream, L.LightningDataModule):
     """Padded-batch loaders of ``dataset(split)`` for ``train``, ``val`` and ``test``.
 
-    The training loader is an endless :class:`~lmc_kornia.data.stream.StreamSampler` stream
+    The training loader is an endless :class:`~lmc_kornia.data.pipeline.stream.StreamSampler` stream
     (a new permutation per pass, resumable from a checkpoint); validation and test loaders
     read their split once, in order.
     """

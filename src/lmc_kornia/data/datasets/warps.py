@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from lmc_kornia.data.sources import putative_record, single
+from lmc_kornia.data.datasets.sources import putative_record, single
 from lmc_kornia.twoview.geometry import centred_intrinsics
 from lmc_kornia.twoview.io import read_gray
 

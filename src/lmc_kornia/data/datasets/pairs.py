@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from lmc_kornia.data.sources import putative_record, single
+from lmc_kornia.data.datasets.sources import putative_record, single
 from lmc_kornia.twoview.geometry import epipolar_labels
 from lmc_kornia.twoview.io import PairEntry, read_gray, read_pairs_file
 

@@ -1,11 +1,9 @@
 """What every image-pair source of ``prepare`` shares: the putatives of two images.
 
-A source (the :class:`~lmc_kornia.data.build.Source` protocol) lives in the module of its
-dataset, with its reader and its labels: :class:`~lmc_kornia.data.pairs.PairsFileSource`,
-:class:`~lmc_kornia.data.detrac.DetracSource`, :class:`~lmc_kornia.data.davis.DavisSource`,
-:class:`~lmc_kornia.data.warps.WarpsSource`, :class:`~lmc_kornia.data.oanet.OANetRawSource`,
-:class:`~lmc_kornia.data.scenes.ScenesSource` and :class:`~lmc_kornia.data.colmap.ColmapSource`.
-``conf/source/<name>.yaml`` builds each from the command line.
+A source (the :class:`~lmc_kornia.data.pipeline.build.Source` protocol) lives in the module of
+its dataset, with its reader and its labels (``PairsFileSource``, ``DetracSource``,
+``DavisSource``, ``WarpsSource``, ``OANetRawSource``, ``ScenesSource``, ``ColmapSource`` in
+:mod:`lmc_kornia.data.datasets`); ``conf/source/<name>.yaml`` builds each from the command line.
 """
 
 from __future__ import annotations

@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from lmc_kornia.data.base import check_ints, worker_ignores_sigterm
-from lmc_kornia.data.collate import pad_collate
-from lmc_kornia.data.stream import Draw, ResumableStream, item_index
+from lmc_kornia.data.pipeline.base import check_ints, worker_ignores_sigterm
+from lmc_kornia.data.pipeline.collate import pad_collate
+from lmc_kornia.data.pipeline.stream import Draw, ResumableStream, item_index
 from lmc_kornia.twoview.geometry import correct_matches, essential_from_pose, pixels_to_camera, pixels_to_unit
 
 
@@ -378,7 +378,7 @@ class SyntheticPairs(Dataset):
 
 
 class SyntheticStream(Dataset):
-    """The training pairs: one fresh pair per :class:`~lmc_kornia.data.stream.Draw` of a stream.
+    """The training pairs: one fresh pair per :class:`~lmc_kornia.data.pipeline.stream.Draw` of a stream.
 
     With ``same_n`` every pair of a batch has the same number of matches (drawn per batch from
     ``cfg.n_range``), so a batch needs no padding: the network's unmasked path is about twice as
@@ -404,7 +404,7 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
         num_workers: DataLoader workers.
         val_size: number of validation (and test) pairs.
         seed: seed of the validation set (the training stream uses ``seed + 1``; it is resumable:
-            see :mod:`lmc_kornia.data.stream`).
+            see :mod:`lmc_kornia.data.pipeline.stream`).
         eig: optional eigenpair settings to compute eigenpairs in the workers
             (see :func:`lmc_kornia.data.pad_collate`); None computes them on the device.
         same_n: the pairs of a training batch share one number of matches (no padding).

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from lmc_kornia.data.sources import putative_record, single
+from lmc_kornia.data.datasets.sources import putative_record, single
 from lmc_kornia.twoview.io import read_gray
 
 

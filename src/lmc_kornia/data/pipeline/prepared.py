@@ -1,7 +1,7 @@
-"""Reading prepared caches (:mod:`lmc_kornia.data.cache`): ``data=pairs|detrac|scenes``.
+"""Reading prepared caches (:mod:`lmc_kornia.data.pipeline.cache`): ``data=pairs|detrac|scenes``.
 
 :class:`PreparedPairs` reads the pairs of one cache, normalised as the cache says; for training
-draws it can take the inputs of an :class:`~lmc_kornia.data.mix.InlierMix` regime and a random
+draws it can take the inputs of an :class:`~lmc_kornia.data.pipeline.mix.InlierMix` regime and a random
 subset of the matches. :class:`PreparedDataModule` builds the train/val/test loaders from caches.
 """
 
@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, Dataset
 
-from lmc_kornia.data.base import SplitDataModule
-from lmc_kornia.data.cache import cache_normalization, read_cache
-from lmc_kornia.data.collate import pad_collate
-from lmc_kornia.data.mix import InlierMix
-from lmc_kornia.data.stream import ConcatPairs, Draw, item_index
+from lmc_kornia.data.pipeline.base import SplitDataModule
+from lmc_kornia.data.pipeline.cache import cache_normalization, read_cache
+from lmc_kornia.data.pipeline.collate import pad_collate
+from lmc_kornia.data.pipeline.mix import InlierMix
+from lmc_kornia.data.pipeline.stream import ConcatPairs, Draw, item_index
 from lmc_kornia.twoview.geometry import essential_from_pose, normalize_matches, normalized_virtual_grid
 
 #: per-match arrays, cut together when a sample keeps a subset of the matches
@@ -34,7 +34,7 @@ class PreparedPairs(Dataset):
         max_rows: training draws with more matches keep a random subset of this many (smaller
             graphs, faster steps; cached eigenpairs are then dropped); ``(lo, hi)``: a cap drawn
             per batch in that range (the pairs of a batch then have similar sizes, little padding).
-        mix: an :class:`~lmc_kornia.data.mix.InlierMix`: each training draw keeps the inputs of
+        mix: an :class:`~lmc_kornia.data.pipeline.mix.InlierMix`: each training draw keeps the inputs of
             a random regime (raw putatives, ratio test, mutual, clean); evaluation indices take
             a fixed regime per pair (drawn from ``mix_seed`` and the index), so that model
             selection sees every regime too.
@@ -172,10 +172,10 @@ class PreparedDataModule(SplitDataModule):
         max_rows: cut training pairs to random subsets of at most this many rows (an int, or a
             ``[lo, hi]`` range drawn per batch).
         synthetic: optional ``{"size": n, "seed": s, **SyntheticConfig fields}``: ``n`` synthetic
-            pairs (:mod:`lmc_kornia.data.synthetic`) mixed into the training set, e.g. static
+            pairs (:mod:`lmc_kornia.data.datasets.synthetic`) mixed into the training set, e.g. static
             pairs with a relative pose (for the geometric loss) next to homography warps.
-        seed: of the training stream (order and subsets; see :mod:`lmc_kornia.data.stream`).
-        mix: :class:`~lmc_kornia.data.mix.InlierMix` options for the training and validation
+        seed: of the training stream (order and subsets; see :mod:`lmc_kornia.data.pipeline.stream`).
+        mix: :class:`~lmc_kornia.data.pipeline.mix.InlierMix` options for the training and validation
             pairs (None: every putative, as prepared).
         eig: eigenpair settings (see :func:`~lmc_kornia.data.pad_collate`): computed in the
             data workers for training batches.
@@ -229,7 +229,7 @@ class PreparedDataModule(SplitDataModule):
             return PreparedPairs(path, self.features, mix=self.mix, mix_seed=self.seed)
         parts: list[Dataset] = [PreparedPairs(p, self.features, self.max_rows, mix=self.mix) for p in path]
         if self.synthetic:
-            from lmc_kornia.data.synthetic import SyntheticConfig, SyntheticPairs
+            from lmc_kornia.data.datasets.synthetic import SyntheticConfig, SyntheticPairs
 
             syn = dict(self.synthetic)
             size, seed = int(syn.pop("size")), int(syn.pop("seed", 0))

@@ -23,9 +23,9 @@ import h5py
 import numpy as np
 from torch.utils.data import Dataset
 
-from lmc_kornia.data.base import SplitDataModule
-from lmc_kornia.data.sources import putative_record, single
-from lmc_kornia.data.stream import Draw, item_index
+from lmc_kornia.data.datasets.sources import putative_record, single
+from lmc_kornia.data.pipeline.base import SplitDataModule
+from lmc_kornia.data.pipeline.stream import Draw, item_index
 from lmc_kornia.twoview.geometry import (
     epipolar_labels,
     essential_from_pose,

@@ -1,7 +1,7 @@
 """Long jobs that stop cleanly and split: SIGTERM as an exception, and ``shard=i/n`` partitions.
 
-Used by :func:`~lmc_kornia.data.build.build_cache` and
-:func:`~lmc_kornia.data.cache.merge_caches` (``prepare``) and by the evaluation's shard merge.
+Used by :func:`~lmc_kornia.data.pipeline.build.build_cache` and
+:func:`~lmc_kornia.data.pipeline.cache.merge_caches` (``prepare``) and by the evaluation's shard merge.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ import numpy as np
 import scipy.io as sio
 from torch.utils.data import DataLoader, Dataset
 
-from lmc_kornia.data.base import worker_ignores_sigterm
-from lmc_kornia.data.collate import pad_collate
+from lmc_kornia.data.pipeline.base import worker_ignores_sigterm
+from lmc_kornia.data.pipeline.collate import pad_collate
 from lmc_kornia.twoview.geometry import pixels_to_unit
 
 

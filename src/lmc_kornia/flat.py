@@ -1,0 +1,93 @@
+"""kornia's flat match lists as padded batches: ``(NC, ...)`` rows with ``batch_indexes`` ↔ ``(B, N, ...)``.
+
+kornia's matchers return every pair's matches in one flat list with an item id per row; LMCNet
+runs on a padded batch with a mask. :class:`FlatLayout` maps one to the other and back, padding
+only the items that have matches (a batch of a few large ids stays small).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class FlatLayout:
+    """Where each flat row goes in the padded batch.
+
+    Attributes:
+        ids: :math:`(B,)` the item ids that have matches, ascending (``B`` items in the batch).
+        item: :math:`(NC,)` each row's position in ``ids``.
+        pos: :math:`(NC,)` each row's slot within its item, in the rows' order.
+        mask: :math:`(B, N)` bool, true for real rows; ``N`` the largest item's count.
+        n_ids: one more than the largest id (the ``B`` a caller's per-item tensors have).
+    """
+
+    ids: Tensor
+    item: Tensor
+    pos: Tensor
+    mask: Tensor
+    n_ids: int
+
+    @classmethod
+    def of(cls, batch_indexes: Tensor) -> FlatLayout:
+        """The layout of non-negative integer ids :math:`(NC,)`, ``NC >= 1``."""
+        ids, item = torch.unique(batch_indexes, sorted=True, return_inverse=True)
+        counts = torch.bincount(item)
+        order = torch.argsort(item, stable=True)
+        starts = torch.cumsum(counts, 0) - counts
+        pos = torch.empty_like(item)
+        pos[order] = torch.arange(len(item), device=item.device) - starts[item[order]]
+        mask = torch.zeros(len(ids), int(counts.max()), dtype=torch.bool, device=item.device)
+        mask[item, pos] = True
+        return cls(ids, item, pos, mask, int(batch_indexes.max()) + 1)
+
+    def pad(self, x: Tensor) -> Tensor:
+        """Rows :math:`(NC, ...)` → :math:`(B, N, ...)`, zeros on padding."""
+        out = x.new_zeros(tuple(self.mask.shape) + tuple(x.shape[1:]))
+        out[self.item, self.pos] = x
+        return out
+
+    def unpad(self, x: Tensor) -> Tensor:
+        """:math:`(B, N, ...)` → the rows :math:`(NC, ...)` in the flat order."""
+        return x[self.item, self.pos]
+
+    def per_item(self, data: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
+        """``data[key]`` for the items that have matches: a per-item tensor of ``n_ids`` rows
+        (``K*`` :math:`(B, 3, 3)`, ``hw*`` :math:`(B, 2)`) keeps the rows in ``ids``; one row
+        or a non-tensor value is kept as it is.
+
+        Raises:
+            ValueError: a per-item tensor whose row count is neither 1 nor ``n_ids``.
+        """
+        b, out = self.n_ids, {}
+        for key in keys:
+            v = data.get(key)
+            rows = v.shape[0] if isinstance(v, Tensor) and v.dim() == (3 if key[0] == "K" else 2) else None
+            if rows is not None and rows not in (1, b):
+                empty = sorted(set(range(b)) - set(self.ids.tolist()))
+                gap = f" (items {empty[:10]} have no matches)" if empty else ""
+                raise ValueError(
+                    f"{key} has {rows} rows but batch_indexes run 0..{b - 1}{gap}: give one row per item "
+                    f"(B = {b}) or a single one for all"
+                )
+            out[key] = v[self.ids.to(v.device)] if rows == b and rows > 1 else v
+        return out
+
+
+def pack_rows(keep: Tensor) -> tuple[Tensor, Tensor]:
+    """The rows ``keep`` :math:`(B, N)` marks, packed to the front of each item.
+
+    Returns:
+        ``idx`` :math:`(B, N')` long, the kept rows' positions in their order (padding slots
+        point at row 0), and their mask :math:`(B, N')`; ``N'`` the largest item's count.
+    """
+    counts = keep.sum(1)
+    order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)
+    n = int(counts.max()) if keep.numel() else 0
+    packed = torch.arange(n, device=keep.device) < counts[:, None]
+    return torch.where(packed, order[:, :n], 0), packed
