@@ -69,7 +69,7 @@ def _flops(fn: Callable[[], object]) -> int:
 def breakdown(n: int, repeat: int, peak: float) -> dict:
     """Median ms of every stage of a training step at batch 8 and N matches per pair."""
     from lmc_kornia.data import SyntheticConfig, pad_collate
-    from lmc_kornia.data.datasets.synthetic import SyntheticStream
+    from lmc_kornia.data.datasets.synthetic_module import SyntheticStream
     from lmc_kornia.data.pipeline.stream import Draw
     from lmc_kornia.graph import laplacian_eigs
     from lmc_kornia.model import LMCNet

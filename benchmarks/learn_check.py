@@ -25,7 +25,7 @@ from torchmetrics.functional.classification import binary_auroc
 
 from lmc_kornia import LMCRefiner
 from lmc_kornia.data import SyntheticConfig
-from lmc_kornia.data.datasets.synthetic import SyntheticStream
+from lmc_kornia.data.datasets.synthetic_module import SyntheticStream
 from lmc_kornia.data.pipeline.stream import Draw
 from lmc_kornia.evaluation.metrics import PairF1
 

@@ -140,3 +140,13 @@ def test_the_readers_of_data_formats_do_not_need_lightning():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+def test_no_module_of_the_package_is_over_400_lines():
+    # #28: a module a newcomer can read in one sitting; split it where it grows past this
+    long = {
+        str(path.relative_to(PACKAGE)): n
+        for _, path in _modules()
+        if (n := len(path.read_text().splitlines())) > 400
+    }
+    assert not long, f"modules over 400 lines (split them by what they do): {long}"

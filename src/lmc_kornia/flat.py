@@ -91,3 +91,47 @@ def pack_rows(keep: Tensor) -> tuple[Tensor, Tensor]:
     n = int(counts.max()) if keep.numel() else 0
     packed = torch.arange(n, device=keep.device) < counts[:, None]
     return torch.where(packed, order[:, :n], 0), packed
+
+
+def flat_matches(data: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
+    """``keypoints0``, ``keypoints1`` :math:`(NC, 2)` and ``batch_indexes`` :math:`(NC,)` (long,
+    zeros when absent) of a kornia matcher's dict, checked.
+
+    Raises:
+        ValueError: naming the key: a missing keypoint key, kornia's matcher-slot spelling
+            (``K2``/``hw2``), wrong shapes (batched LightGlue features get a hint), or
+            ``batch_indexes`` that are not integers of shape :math:`(NC,)`.
+    """
+    for key in ("keypoints0", "keypoints1"):
+        if key not in data:
+            raise ValueError(f"LMCRefiner input needs {key!r} (NC, 2); got keys {sorted(data)}")
+    slot = sorted(k for k in ("K2", "hw2", "responses2") if k in data)
+    if slot:
+        raise ValueError(
+            f"LMCRefiner's dict names the images 0 and 1 (K0/K1, hw0/hw1, as keypoints0/1); got {slot}, "
+            "the spelling of kornia's matcher slot (LMCMatcher: K1/K2, hw1/hw2, K1 the first image)"
+        )
+    k0, k1 = data["keypoints0"], data["keypoints1"]
+    for key, k in (("keypoints0", k0), ("keypoints1", k1)):
+        if not isinstance(k, Tensor) or k.dim() != 2 or k.shape[-1] != 2:
+            shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
+            hint = (
+                ": batched (B, N, 2) features with matches0/matches (LightGlue, glue-factory) become "
+                "this dict with lmc_kornia.adapters.from_lightglue(feats0, feats1, matches01)"
+                if isinstance(k, Tensor) and k.dim() == 3
+                else ""
+            )
+            raise ValueError(f"{key} must have shape (NC, 2), got {shape}{hint}")
+    if k0.shape != k1.shape:
+        raise ValueError(f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}")
+    nc = k0.shape[0]
+    bidx = data.get("batch_indexes")
+    if bidx is not None and (
+        not isinstance(bidx, Tensor) or bidx.is_floating_point() or bidx.dtype == torch.bool
+    ):
+        kind = bidx.dtype if isinstance(bidx, Tensor) else type(bidx).__name__
+        raise ValueError(f"batch_indexes must be an integer tensor (NC,), got {kind}")
+    bidx = torch.zeros(nc, dtype=torch.long, device=k0.device) if bidx is None else bidx.long()
+    if bidx.shape != (nc,):
+        raise ValueError(f"batch_indexes must have shape (NC,) = ({nc},), got {tuple(bidx.shape)}")
+    return k0, k1, bidx

@@ -4,16 +4,10 @@ It takes the flat dict a kornia matcher returns (``keypoints0``/``keypoints1`` :
 in pixels, ``batch_indexes`` :math:`(NC,)`, ...) and returns the same dict, every input key
 unchanged, plus ``inlier_logits``, ``inlier_probs`` and ``inliers`` :math:`(NC,)`.
 
-Coordinates are normalised before the network, the way the checkpoint was trained
-(``normalization`` in its config):
-
-- ``"intrinsics"``: ``K^{-1}`` with ``K0``/``K1`` :math:`(B, 3, 3)`: the relative-pose
-  setting of YFCC100M/SUN3D (LMCNet's main models);
-- ``"image"``: ``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``: the dynamic-scene
-  setting (DETRAC), or any pair without intrinsics.
-
-Giving the other kind than the checkpoint expects works but warns, since the model then
-sees coordinates of another scale than it was trained on.
+Coordinates are normalised the way the checkpoint was trained (``normalization``):
+``"intrinsics"`` (``K^{-1}`` with ``K0``/``K1`` :math:`(B, 3, 3)`, relative pose) or ``"image"``
+(``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``, dynamic scenes or no intrinsics); the
+other kind works but warns.
 """
 
 from __future__ import annotations
@@ -29,7 +23,7 @@ from torch import Tensor, nn
 
 from lmc_kornia.checks import check_finite_rows, check_mask
 from lmc_kornia.files import atomic_path
-from lmc_kornia.flat import FlatLayout, pack_rows
+from lmc_kornia.flat import FlatLayout, flat_matches, pack_rows
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.normalization import NORMALIZATIONS, normalize_pixels
 from lmc_kornia.model.side import (
@@ -111,14 +105,11 @@ class LMCRefiner(nn.Module):
         self.prefilter = resolve_prefilter(prefilter, self.net.conf["side_info"])
 
     def set_backend(self, backend: str, cache_dir: str | os.PathLike | None = None) -> LMCRefiner:
-        """Run inference eagerly (``"torch"``) or in onnxruntime (``"onnxruntime"``).
+        """Run inference eagerly (``"torch"``) or in onnxruntime (``"onnxruntime"``); returns ``self``.
 
-        With ``"onnxruntime"`` the network (not the kNN graph or the eigen-solve) is exported to
-        ONNX once per weight (cached in ``cache_dir``, default
-        :func:`~lmc_kornia.model.onnx_backend.onnx_cache_dir`; exported again when the weights
-        change) and eval-mode, no-gradient, float32 CPU calls run it there; everything else
-        (training, gradients, CUDA, float64, items of at most ``max(knn, k_e)`` matches) runs
-        eagerly. The logits agree with eager ones to about 1e-4. Returns ``self``.
+        With ``"onnxruntime"`` the network is exported once per weight (cached in ``cache_dir``;
+        :class:`~lmc_kornia.model.onnx_backend.OnnxNetwork`) and eval-mode, no-gradient float32
+        CPU calls run it there, the rest eagerly; the logits agree with eager ones to ~1e-4.
 
         Raises:
             ValueError: an unknown backend, or ``"onnxruntime"`` for a ``spectral="solve"`` model.
@@ -341,45 +332,11 @@ class LMCRefiner(nn.Module):
             return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
 
     def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
-        """Every input of the exported network (:mod:`lmc_kornia.model.export`) for one pair.
+        """Every input of the exported network (:mod:`lmc_kornia.model.export`) for one pair of
+        :meth:`forward`'s dict: :func:`~lmc_kornia.model.export.export_inputs_of`."""
+        from lmc_kornia.model.export import export_inputs_of
 
-        Args:
-            data: the dict :meth:`forward` takes, for one pair (no ``batch_indexes`` beyond 0):
-                ``keypoints0/1`` :math:`(N, 2)`, ``K0/K1`` or ``hw0/hw1``, and the weight's
-                LMCNet-F features and side information.
-
-        Returns:
-            ``(xs, knn_idx, eigvals, eigvecs, *extra)`` with batch 1, in the order of
-            :func:`~lmc_kornia.model.export.extra_inputs`: what the exported program (ONNX,
-            ``torch.export``) takes. The coordinate normalisation, the kNN query and the
-            eigen-solve run here, in Python; only the network runs in the exported graph. Every
-            row is given: with ``prefilter="mutual"``, drop the rows with ``mutual`` 0 first.
-
-        Raises:
-            ValueError: more than one pair, at most ``knn`` matches, or a bad input (as :meth:`forward`).
-        """
-        from lmc_kornia.model.export import extra_inputs, graph_inputs
-
-        bidx = data.get("batch_indexes")
-        if isinstance(bidx, Tensor) and bidx.numel() and bool((bidx != 0).any()):
-            raise ValueError("export_inputs takes one pair: batch_indexes must be all 0")
-        k0, k1 = data.get("keypoints0"), data.get("keypoints1")
-        if not isinstance(k0, Tensor) or not isinstance(k1, Tensor) or k0.dim() != 2 or k0.shape != k1.shape:
-            raise ValueError("export_inputs needs keypoints0 and keypoints1 of one shape (N, 2)")
-        m = torch.ones(1, k0.shape[0], dtype=torch.bool, device=k0.device)
-        xs = self.normalize(
-            k0[None], k1[None], data.get("K0"), data.get("K1"), data.get("hw0"), data.get("hw1")
-        )
-        xs = xs.to(self.net.predictor.weight.dtype)
-        given = {k: data[k][None] if isinstance(data.get(k), Tensor) else None for k in SIDE_CHANNELS}
-        extra = {"side": side_tensor(self.net.conf["side_info"], given, xs, m)}
-        for key in ("image_feats", "geom_feats"):
-            if isinstance(data.get(key), Tensor):
-                extra[key] = data[key][None].to(xs.dtype)
-        missing = [k for k in extra_inputs(self.net) if extra.get(k) is None]
-        if missing:
-            raise ValueError(f"this weight's exported network also takes {missing}; give them in the dict")
-        return (xs, *graph_inputs(self.net, xs), *(extra[k] for k in extra_inputs(self.net)))
+        return export_inputs_of(self, data)
 
     def probabilities(self, logits: Tensor) -> Tensor:
         """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
@@ -401,40 +358,8 @@ class LMCRefiner(nn.Module):
             and ``inliers`` (bool), all :math:`(NC,)`, on the input's device. In eval mode with
             inputs that need no gradient, no autograd graph is built.
         """
-        for key in ("keypoints0", "keypoints1"):
-            if key not in data:
-                raise ValueError(f"LMCRefiner input needs {key!r} (NC, 2); got keys {sorted(data)}")
-        slot = sorted(k for k in ("K2", "hw2", "responses2") if k in data)
-        if slot:
-            raise ValueError(
-                f"LMCRefiner's dict names the images 0 and 1 (K0/K1, hw0/hw1, as keypoints0/1); got {slot}, "
-                "the spelling of kornia's matcher slot (LMCMatcher: K1/K2, hw1/hw2, K1 the first image)"
-            )
-        k0, k1 = data["keypoints0"], data["keypoints1"]
-        for key, k in (("keypoints0", k0), ("keypoints1", k1)):
-            if not isinstance(k, Tensor) or k.dim() != 2 or k.shape[-1] != 2:
-                shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
-                hint = (
-                    ": batched (B, N, 2) features with matches0/matches (LightGlue, glue-factory) become "
-                    "this dict with lmc_kornia.adapters.from_lightglue(feats0, feats1, matches01)"
-                    if isinstance(k, Tensor) and k.dim() == 3
-                    else ""
-                )
-                raise ValueError(f"{key} must have shape (NC, 2), got {shape}{hint}")
-        if k0.shape != k1.shape:
-            raise ValueError(
-                f"keypoints0 and keypoints1 differ in shape: {tuple(k0.shape)} vs {tuple(k1.shape)}"
-            )
+        k0, k1, bidx = flat_matches(data)
         nc = k0.shape[0]
-        bidx = data.get("batch_indexes")
-        if bidx is not None and (
-            not isinstance(bidx, Tensor) or bidx.is_floating_point() or bidx.dtype == torch.bool
-        ):
-            kind = bidx.dtype if isinstance(bidx, Tensor) else type(bidx).__name__
-            raise ValueError(f"batch_indexes must be an integer tensor (NC,), got {kind}")
-        bidx = torch.zeros(nc, dtype=torch.long, device=k0.device) if bidx is None else bidx.long()
-        if bidx.shape != (nc,):
-            raise ValueError(f"batch_indexes must have shape (NC,) = ({nc},), got {tuple(bidx.shape)}")
         out = dict(data)
         if nc == 0:
             out["inlier_logits"] = k0.new_zeros(0)

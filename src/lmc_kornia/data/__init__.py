@@ -23,7 +23,7 @@ _EXPORTS = {
     "PreparedDataModule": "pipeline.prepared",
     "PreparedPairs": "pipeline.prepared",
     "SyntheticConfig": "datasets.synthetic",
-    "SyntheticDataModule": "datasets.synthetic",
+    "SyntheticDataModule": "datasets.synthetic_module",
     "pad_collate": "pipeline.collate",
     "sample_pair": "datasets.synthetic",
 }

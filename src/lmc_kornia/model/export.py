@@ -17,13 +17,16 @@ Example::
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.network import LMCNet
+from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
 
 
 class GraphInputNet(nn.Module):
@@ -125,3 +128,41 @@ def export_onnx(net: LMCNet, path: str | Path, example: tuple[Tensor, ...], opse
             dynamo=True,
         )
     return path
+
+
+def export_inputs_of(refiner: Any, data: Mapping[str, Any]) -> tuple[Tensor, ...]:
+    """Every input of the exported network for one pair of :meth:`LMCRefiner.forward`'s dict.
+
+    Args:
+        refiner: an :class:`~lmc_kornia.LMCRefiner` (its ``normalize`` and ``net``).
+        data: ``keypoints0/1`` :math:`(N, 2)`, ``K0/K1`` or ``hw0/hw1``, and the weight's
+            LMCNet-F features and side information; no ``batch_indexes`` beyond 0.
+
+    Returns:
+        ``(xs, knn_idx, eigvals, eigvecs, *extra)`` with batch 1, in the order of
+        :func:`extra_inputs`. The normalisation, the kNN query and the eigen-solve run here;
+        every row is given (with ``prefilter="mutual"``, drop the rows with ``mutual`` 0 first).
+
+    Raises:
+        ValueError: more than one pair, at most ``knn`` matches, or a bad input.
+    """
+    bidx = data.get("batch_indexes")
+    if isinstance(bidx, Tensor) and bidx.numel() and bool((bidx != 0).any()):
+        raise ValueError("export_inputs takes one pair: batch_indexes must be all 0")
+    k0, k1 = data.get("keypoints0"), data.get("keypoints1")
+    if not isinstance(k0, Tensor) or not isinstance(k1, Tensor) or k0.dim() != 2 or k0.shape != k1.shape:
+        raise ValueError("export_inputs needs keypoints0 and keypoints1 of one shape (N, 2)")
+    m = torch.ones(1, k0.shape[0], dtype=torch.bool, device=k0.device)
+    xs = refiner.normalize(
+        k0[None], k1[None], data.get("K0"), data.get("K1"), data.get("hw0"), data.get("hw1")
+    )
+    xs = xs.to(refiner.net.predictor.weight.dtype)
+    given = {k: data[k][None] if isinstance(data.get(k), Tensor) else None for k in SIDE_CHANNELS}
+    extra = {"side": side_tensor(refiner.net.conf["side_info"], given, xs, m)}
+    for key in ("image_feats", "geom_feats"):
+        if isinstance(data.get(key), Tensor):
+            extra[key] = data[key][None].to(xs.dtype)
+    missing = [k for k in extra_inputs(refiner.net) if extra.get(k) is None]
+    if missing:
+        raise ValueError(f"this weight's exported network also takes {missing}; give them in the dict")
+    return (xs, *graph_inputs(refiner.net, xs), *(extra[k] for k in extra_inputs(refiner.net)))

@@ -229,7 +229,8 @@ class PreparedDataModule(SplitDataModule):
             return PreparedPairs(path, self.features, mix=self.mix, mix_seed=self.seed)
         parts: list[Dataset] = [PreparedPairs(p, self.features, self.max_rows, mix=self.mix) for p in path]
         if self.synthetic:
-            from lmc_kornia.data.datasets.synthetic import SyntheticConfig, SyntheticPairs
+            from lmc_kornia.data.datasets.synthetic import SyntheticConfig
+            from lmc_kornia.data.datasets.synthetic_module import SyntheticPairs
 
             syn = dict(self.synthetic)
             size, seed = int(syn.pop("size")), int(syn.pop("seed", 0))
