@@ -66,7 +66,7 @@ def test_synthetic_pose_evaluation_with_a_checkpoint(tmp_path):
 
 
 def test_bad_pruner_and_missing_checkpoint(tmp_path):
-    with pytest.raises(ValueError, match=r"unknown pruners \['magic'\]; known: \['none', 'oracle', 'ratio'"):
+    with pytest.raises(ValueError, match=r"unknown pruners \['magic'\]; known: \['adalam', 'gms', 'lmcnet'"):
         evaluate(_cfg(["pruners=[none,magic]", f"output_dir={tmp_path}"]))
     with pytest.raises(ValueError, match="needs checkpoint="):
         evaluate(_cfg(["pruners=[lmcnet]", "checkpoint=null", f"output_dir={tmp_path}"]))
@@ -308,3 +308,24 @@ def test_lmcnet_f_checkpoint_gets_the_descriptor_features(tmp_path):
     # a set without descriptor features: a clear error, not a silent coordinates-only run
     with pytest.raises(ValueError, match=r"needs \['image_feats', 'geom_feats'\]"):
         evaluate(_cfg(base))
+
+
+def test_every_pruner_is_built_from_its_yaml_and_takes_the_top_level_settings():
+    # #28: a pruner is a class and conf/pruner/<name>.yaml; no list or branch to extend
+    from lmc_kornia.cli.evaluate import available_pruners, build_pose, build_pruners
+
+    names = available_pruners()
+    assert {"none", "oracle", "ratio", "mutual", "adalam", "ransac_only", "lmf", "lmcnet"} <= set(names)
+    try:
+        import cv2
+
+        has_gms = hasattr(cv2, "xfeatures2d")
+    except ImportError:
+        has_gms = False
+    chosen = [n for n in names if n != "gms" or has_gms]
+    cfg = _cfg([f"pruners=[{','.join(chosen)}]", "ratio.threshold=0.7", "lmf.k_e=64", "device=cpu"])
+    built = build_pruners(cfg, build_pose(cfg))
+    assert list(built) == chosen
+    assert built["ratio"].threshold == 0.7 and built["lmf"].kw["k_e"] == 64
+    assert built["lmcnet"].refiner.prefilter == "none"  # pose-v2, the default checkpoint
+    assert built["ransac_only"].pose is not None

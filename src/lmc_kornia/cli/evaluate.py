@@ -51,11 +51,12 @@ from __future__ import annotations
 import json
 import logging
 import re
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import hydra
-from hydra.utils import instantiate
+from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.cli.entry_points import user_errors
@@ -76,17 +77,7 @@ from lmc_kornia.files import write_text_atomic
 from lmc_kornia.runtime import match_threads_to_cpus, resolve_device, tune_malloc
 from lmc_kornia.twoview.drawing import draw_matches
 from lmc_kornia.twoview.estimators import PairPose, make_estimator
-from lmc_kornia.twoview.pruners import (
-    GMS,
-    LMF,
-    PRUNERS,
-    AdaLAM,
-    LMCNetPruner,
-    Pruner,
-    RansacOnly,
-    RatioTest,
-    Record,
-)
+from lmc_kornia.twoview.pruners import KeepAll, LMCNetPruner, Pruner, Record
 
 log = logging.getLogger(__name__)
 
@@ -107,33 +98,32 @@ def build_pose(cfg: DictConfig) -> PairPose:
     )
 
 
+def available_pruners() -> list[str]:
+    """The names ``pruners=[...]`` takes: one ``conf/pruner/<name>.yaml`` each."""
+    folder = resources.files("lmc_kornia.conf") / "pruner"
+    return sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
 def build_pruners(cfg: DictConfig, pose: PairPose) -> dict[str, Pruner]:
-    """The pruners of ``cfg.pruners`` (checked up front: an unknown name lists the known ones)."""
-    unknown = [p for p in cfg.pruners if p not in PRUNERS]
+    """The pruners of ``cfg.pruners``, each built from ``conf/pruner/<name>.yaml`` (``_target_``,
+    its settings interpolated from the top-level config, and ``_runtime_``: the objects the
+    command gives it, here ``pose``). Checked up front: an unknown name lists the known ones."""
+    known = available_pruners()
+    unknown = [p for p in cfg.pruners if p not in known]
     if unknown:
-        raise ValueError(f"unknown pruners {unknown}; known: {list(PRUNERS)}")
+        raise ValueError(f"unknown pruners {unknown}; known: {known}")
+    runtime = {"pose": pose}
     out: dict[str, Pruner] = {}
     for name in cfg.pruners:
-        if name == "lmcnet":
-            if not cfg.checkpoint:
-                raise ValueError(
-                    "pruner 'lmcnet' needs checkpoint=<name or path> (e.g. pose-v2 or a run's lmc_refiner.pt)"
-                )
-            out[name] = LMCNetPruner(
-                cfg.checkpoint, cfg.lmcnet_threshold, cfg.pseudo_focal, cfg.device, cfg.lmcnet_prefilter
-            )
-        elif name == "ratio":
-            out[name] = RatioTest(cfg.ratio.threshold)
-        elif name == "adalam":
-            out[name] = AdaLAM(_plain(cfg.adalam), cfg.device)
-        elif name == "ransac_only":
-            out[name] = RansacOnly(pose, cfg.estimator.f_threshold_px)
-        elif name == "lmf":
-            out[name] = LMF(**_plain(cfg.lmf))
-        elif name == "gms":
-            out[name] = GMS()
-        else:
-            out[name] = PRUNERS[name]()
+        node = OmegaConf.load(str(resources.files("lmc_kornia.conf") / "pruner" / f"{name}.yaml"))
+        root = cfg.copy()
+        OmegaConf.set_struct(root, False)
+        root["_pruner_"] = node  # its ${...} settings resolve against the command's config
+        spec = OmegaConf.to_container(root["_pruner_"], resolve=True)
+        assert isinstance(spec, dict)
+        given = {k: runtime[k] for k in spec.pop("_runtime_", [])}
+        # the class called directly (not hydra's instantiate): its ValueErrors reach the user as they are
+        out[name] = get_class(spec.pop("_target_"))(**spec, **given)
     return out
 
 
@@ -281,7 +271,7 @@ def evaluate_sweep(cfg: DictConfig) -> dict[str, Any]:
         log.warning("left out, not finished: %s", unfinished)
     check_config(cfg)
     pose = build_pose(cfg)
-    pruners: dict[str, Pruner] = {"none": PRUNERS["none"]()}
+    pruners: dict[str, Pruner] = {"none": KeepAll()}
     pruners.update({r.key: LMCNetPruner(str(r.weight), None, cfg.pseudo_focal, cfg.device) for r in runs})
     per_set: dict[str, dict[str, dict[str, Any]]] = {}
     for name, overrides in cfg.ablations.sets.items():

@@ -52,11 +52,12 @@ hydra:
       on the same putative matches; pose AUC, precision/recall/F1, time; results.json and .md.
 
       Input: pairs_file=<SuperGlue pairs file> image_dir=<images>, or data=<config> (its test split).
-      Config groups: data (synthetic, mismatch, detrac, pairs, scenes, yfcc, sun3d),
-      features (sift, kornia_sift, disk), estimator (ransac, usac_magsac, poselib),
-      eval_experiment (+eval_experiment=robustness: the outlier study; +eval_experiment=ablations
-      sweep_dir=<dir>: every run of a training sweep, e.g. +sweep=table5, as one table).
+      +eval_experiment=robustness: the outlier study; +eval_experiment=ablations sweep_dir=<dir>:
+      every run of a training sweep (e.g. +sweep=table5) as one table.
       Scale-out: shard=i/n scores one part of the pairs; merge=[dir,...] joins the parts.
+
+      Config groups (group=option; pruners=[...] takes the options of pruner, one yaml each):
+      $APP_CONFIG_GROUPS
 
       Examples:
         python -m lmc_kornia.evaluate pairs_file=pairs_with_gt.txt image_dir=. "pruners=[none,ratio,adalam,lmf,lmcnet]"

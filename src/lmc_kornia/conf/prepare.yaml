@@ -22,8 +22,10 @@ hydra:
       python -m lmc_kornia.prepare: a data source -> local features -> nearest-neighbour putatives ->
       labels -> an HDF5 training cache (resumable; SIGTERM-safe; shard=i/n, merge=[...]).
 
-      Config groups: source (detrac, davis, pairs, warps, oanet_raw, scenes, colmap),
-      features (sift, kornia_sift, disk). A source's options: python -m lmc_kornia.prepare source=<name> --cfg job
+      A source's options: python -m lmc_kornia.prepare source=<name> --cfg job
+
+      Config groups (group=option):
+      $APP_CONFIG_GROUPS
 
       Examples:
         python -m lmc_kornia.prepare source=scenes root=train_scenes output=scenes.h5 workers=2

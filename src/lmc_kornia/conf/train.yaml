@@ -36,9 +36,8 @@ hydra:
       python -m lmc_kornia.train: train LMCNet (Lightning + Hydra). The run directory gets
       checkpoints/last.ckpt (resume: ckpt_path=...), lmc_refiner.pt (LMCRefiner.from_pretrained) and summary.json.
 
-      Config groups: model (lmcnet), data (synthetic, scenes, pairs, detrac, yfcc, sun3d, mismatch),
-      loss, optim (adam, adamw), trainer (default, cpu, gpu, ddp, paper), callbacks, logger,
-      experiment (+experiment=...: ablation_*, pose_v1, pose_v2, pose_sift_v1, pose_sift_v2, dynamic_v1, ...).
+      Config groups (group=option; +experiment=<option>, +sweep=<option>):
+      $APP_CONFIG_GROUPS
 
       Examples:
         python -m lmc_kornia.train                                  # the quick CPU profile, synthetic pairs

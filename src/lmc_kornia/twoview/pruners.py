@@ -10,6 +10,8 @@ knows which pruners depend on descriptor cues it cannot make for random outliers
 - :class:`GMS` (OpenCV contrib's ``matchGMS``), :class:`AdaLAM` (kornia's ``AdalamFilter``);
 - :class:`RansacOnly`: the robust estimator's inliers on all matches;
 - :class:`LMF` (Laplacian Motion Fitting, Algorithm 1) and :class:`LMCNetPruner` (a weight).
+
+``evaluate`` builds each from ``conf/pruner/<name>.yaml`` (``_target_`` and its settings).
 """
 
 from __future__ import annotations
@@ -272,6 +274,10 @@ class LMCNetPruner(Pruner):
         device: Any = "cpu",
         prefilter: str = "auto",
     ) -> None:
+        if not checkpoint:
+            raise ValueError(
+                "pruner 'lmcnet' needs checkpoint=<name or path> (e.g. pose-v2 or a run's lmc_refiner.pt)"
+            )
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
             raise ValueError(
                 f"lmcnet_threshold is on the inlier probability and must be in [0, 1], got {threshold}"
@@ -337,9 +343,3 @@ class LMCNetPruner(Pruner):
             logits = self.refiner.net(rows.pop("xs"), **rows)
         out[keep.cpu()] = (self.refiner.probabilities(logits) > self.threshold)[0].cpu()
         return out.numpy()
-
-
-#: the pruners by their ``pruners=[...]`` names
-PRUNERS: dict[str, type[Pruner]] = {
-    p.name: p for p in (KeepAll, Oracle, RatioTest, MutualNN, GMS, AdaLAM, RansacOnly, LMF, LMCNetPruner)
-}
