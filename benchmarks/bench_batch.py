@@ -64,8 +64,8 @@ def _batched(pairs: list[dict]) -> dict:
     }
 
 
-def batched_vs_single(count: int, n: int, repeat: int) -> dict:
-    refiner = LMCRefiner.from_pretrained("pose-v1").eval()
+def batched_vs_single(count: int, n: int, repeat: int, backend: str = "torch") -> dict:
+    refiner = LMCRefiner.from_pretrained("pose-v1", backend=backend).eval()
     pairs = _pairs(count, n)
     batch = _batched(pairs)
     with torch.inference_mode():
@@ -131,6 +131,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--sizes", type=int, nargs="*", default=[500, 1000, 2000, 4000, 8000])
     ap.add_argument("--one-size", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--backend", default="torch", choices=["torch", "onnxruntime"], help="of batched_vs_single"
+    )
     args = ap.parse_args()
     tuned = tune_malloc()
     if args.one_size is not None:
@@ -141,7 +144,8 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "malloc_tuned": tuned,
-        "batched_vs_single": batched_vs_single(args.pairs, args.n, args.repeat),
+        "backend": args.backend,
+        "batched_vs_single": batched_vs_single(args.pairs, args.n, args.repeat, args.backend),
         "single_pair": {},
     }
     for n in args.sizes:
