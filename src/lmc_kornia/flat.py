@@ -135,3 +135,17 @@ def flat_matches(data: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
     if bidx.shape != (nc,):
         raise ValueError(f"batch_indexes must have shape (NC,) = ({nc},), got {tuple(bidx.shape)}")
     return k0, k1, bidx
+
+
+def gather_rows(t: Tensor | None, idx: Tensor, packed: Tensor) -> Tensor | None:
+    """``t`` :math:`(B, N, C)` at the packed rows ``idx`` of :func:`pack_rows`, :math:`(B, N', C)`
+    (0 on padding); None stays None."""
+    if t is None:
+        return None
+    return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1])) * packed[..., None]
+
+
+def scatter_rows(out: Tensor, idx: Tensor, packed: Tensor, values: Tensor) -> Tensor:
+    """``out`` :math:`(B, N)` with the packed rows' ``values`` :math:`(B, N')` put back in place."""
+    rows = torch.arange(len(idx), device=idx.device)[:, None].expand_as(idx)
+    return out.index_put((rows[packed], idx[packed]), values[packed].to(out.dtype))

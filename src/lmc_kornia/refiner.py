@@ -23,8 +23,9 @@ from torch import Tensor, nn
 
 from lmc_kornia.checks import check_finite_rows, check_mask
 from lmc_kornia.files import atomic_path
-from lmc_kornia.flat import FlatLayout, flat_matches, pack_rows
+from lmc_kornia.flat import FlatLayout, flat_matches, gather_rows, pack_rows, scatter_rows
 from lmc_kornia.model import LMCNet
+from lmc_kornia.model.export import export_inputs_of
 from lmc_kornia.model.normalization import NORMALIZATIONS, normalize_pixels
 from lmc_kornia.model.side import (
     PREFILTERED_LOGIT,
@@ -285,57 +286,59 @@ class LMCRefiner(nn.Module):
         k0 = torch.where(m[..., None], kpts0, torch.zeros_like(kpts0))
         k1 = torch.where(m[..., None], kpts1, torch.zeros_like(kpts1))
         xs = self.normalize(k0, k1, K0, K1, hw0, hw1)
+        cues = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
+        return self.score_normalized(xs, mask, image_feats, geom_feats, **cues)
+
+    def score_normalized(
+        self,
+        xs: Tensor,
+        mask: Tensor | None = None,
+        image_feats: Tensor | None = None,
+        geom_feats: Tensor | None = None,
+        *,
+        ratio: Tensor | None = None,
+        mutual: Tensor | None = None,
+        match_scores: Tensor | None = None,
+    ) -> Tensor:
+        """:meth:`score` of :math:`(B, N, 4)` correspondences already in the weight's coordinates
+        (``normalization``), with no pixel checks: :math:`(B, N)` logits."""
+        m = check_mask(mask, xs)
+        given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
         if self.net.conf["image_feats_dim"] and image_feats is None:
             raise ValueError(
                 "this is an LMCNet-F weight: it needs the descriptor features image_feats/geom_feats; "
                 "use LMCMatcher (it builds them from descriptors and LAFs), or build them with "
                 "lmc_kornia.model.features.features_for_matches"
             )
-        given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
         side = side_tensor(self.net.conf["side_info"], given, xs, m)
         keep = prefilter_mask(self.prefilter, given, m)
-        grad = any(t.requires_grad for t in (kpts0, kpts1, image_feats, geom_feats) if isinstance(t, Tensor))
+        grad = any(t.requires_grad for t in (xs, image_feats, geom_feats) if isinstance(t, Tensor))
+        inputs = {"image_feats": image_feats, "geom_feats": geom_feats, "side": side}
         if keep is m:
-            return self._logits(xs, mask, image_feats, geom_feats, side, grad)
+            return self._logits(xs, mask, grad, **inputs)
         # the pre-filter's rows only, packed: the graph and the network see fewer matches
         idx, packed = pack_rows(keep)
         out = torch.where(m, PREFILTERED_LOGIT, 0.0).to(xs.dtype)
         if idx.shape[1] == 0:
             return out
+        packed_inputs = {k: gather_rows(t, idx, packed) for k, t in inputs.items()}
+        logits = self._logits(gather_rows(xs, idx, packed), packed, grad, **packed_inputs)
+        return scatter_rows(out, idx, packed, logits)
 
-        def take(t: Tensor | None) -> Tensor | None:
-            if t is None:
-                return None
-            return t.gather(1, idx[..., None].expand(-1, -1, t.shape[-1])) * packed[..., None]  # padding 0
-
-        logits = self._logits(take(xs), packed, take(image_feats), take(geom_feats), take(side), grad)
-        rows = torch.arange(len(idx), device=idx.device)[:, None].expand_as(idx)
-        return out.index_put((rows[packed], idx[packed]), logits[packed].to(out.dtype))
-
-    def _logits(
-        self,
-        xs: Tensor,
-        mask: Tensor | None,
-        image_feats: Tensor | None,
-        geom_feats: Tensor | None,
-        side: Tensor | None,
-        grad: bool,
-    ) -> Tensor:
+    def _logits(self, xs: Tensor, mask: Tensor | None, grad: bool, **inputs: Tensor | None) -> Tensor:
         """The network's logits :math:`(B, N)`, in onnxruntime where the backend and inputs allow."""
         if self.training or grad:
-            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
+            return self.net(xs, mask=mask, **inputs)
         # inference (eval mode, inputs without gradients): no autograd graph is kept; at
         # N = 20000 that is the difference between 0.4 and 2.7 GB of peak memory
         with torch.no_grad():
             if self._onnx is not None and self._onnx.supports(xs):
-                return self._onnx(xs, mask, image_feats=image_feats, geom_feats=geom_feats, side=side)
-            return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, mask=mask, side=side)
+                return self._onnx(xs, mask, **inputs)
+            return self.net(xs, mask=mask, **inputs)
 
     def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
         """Every input of the exported network (:mod:`lmc_kornia.model.export`) for one pair of
         :meth:`forward`'s dict: :func:`~lmc_kornia.model.export.export_inputs_of`."""
-        from lmc_kornia.model.export import export_inputs_of
-
         return export_inputs_of(self, data)
 
     def probabilities(self, logits: Tensor) -> Tensor:

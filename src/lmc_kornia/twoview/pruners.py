@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.lmf import laplacian_motion_fitting
-from lmc_kornia.model.side import SIDE_CHANNELS, prefilter_mask, side_tensor
+from lmc_kornia.model.side import SIDE_CHANNELS
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import resolve_device
 from lmc_kornia.twoview.estimators import PairPose
@@ -332,14 +332,7 @@ class LMCNetPruner(Pruner):
             for k in SIDE_CHANNELS
             if k in rec
         }
-        side = side_tensor(self.refiner.net.conf["side_info"], given, xs)
-        every = torch.ones(xs.shape[:2], dtype=torch.bool, device=dev)
-        keep = prefilter_mask(self.refiner.prefilter, given, every)[0]
-        out = torch.zeros(xs.shape[1], dtype=torch.bool)
-        if not bool(keep.any()):
-            return out.numpy()
-        rows = {k: v[:, keep] for k, v in {"xs": xs, "side": side, **feats}.items() if v is not None}
+        # the refiner's own path after normalisation: side information, the pre-filter, the backend
         with torch.no_grad():
-            logits = self.refiner.net(rows.pop("xs"), **rows)
-        out[keep.cpu()] = (self.refiner.probabilities(logits) > self.threshold)[0].cpu()
-        return out.numpy()
+            logits = self.refiner.score_normalized(xs, **feats, **given)
+        return (self.refiner.probabilities(logits) > self.threshold)[0].cpu().numpy()
