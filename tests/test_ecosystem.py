@@ -30,6 +30,20 @@ def _fox_putatives(data_dir, num_features):
     return e, detect_and_match(im0, im1, {"num_features": num_features})
 
 
+def fox_refiner_input(data_dir, num_features):
+    """The first nerf_fox_a pair's putatives as the refiner's dict, with K and the descriptor cues."""
+    e, put = _fox_putatives(data_dir, num_features)
+    px = torch.from_numpy(put["pixels"]).float()
+    return {
+        "keypoints0": px[:, :2],
+        "keypoints1": px[:, 2:],
+        "K0": torch.from_numpy(e.K0)[None],
+        "K1": torch.from_numpy(e.K1)[None],
+        "ratio": torch.from_numpy(put["ratio"]).float(),
+        "mutual": torch.from_numpy(put["mutual"]).float(),
+    }
+
+
 @pytest.mark.realdata
 def test_lmc_matcher_keeps_what_matching_then_the_refiner_keeps(data_dir):
     import kornia.feature as KF
@@ -508,16 +522,8 @@ def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(
     pytest.importorskip("onnxscript")
     from lmc_kornia.model.export import export_onnx, extra_inputs
 
-    e, put = _fox_putatives(data_dir, 800)
-    px = torch.from_numpy(put["pixels"]).float()
-    data = {
-        "keypoints0": px[:, :2],
-        "keypoints1": px[:, 2:],
-        "K0": torch.from_numpy(e.K0)[None],
-        "K1": torch.from_numpy(e.K1)[None],
-        "ratio": torch.from_numpy(put["ratio"]).float(),
-        "mutual": torch.from_numpy(put["mutual"]).float(),
-    }
+    data = fox_refiner_input(data_dir, 800)
+    n = len(data["keypoints0"])
     torch.manual_seed(0)
     # a side-information net; export_inputs gives every row, so compare with no pre-filter
     refiner = LMCRefiner(side_info=["ratio", "mutual"], threshold=0.5, prefilter="none").eval()
@@ -538,7 +544,7 @@ def test_export_inputs_and_onnxruntime_keep_the_refiners_matches_on_a_real_pair(
     assert 0 < int(kept.sum()) < len(kept)
     assert (kept_onnx != kept).float().mean() < 0.005  # the same set (a borderline match may flip)
     with pytest.raises(ValueError, match="one pair"):
-        refiner.export_inputs({**data, "batch_indexes": torch.ones(len(px), dtype=torch.long)})
+        refiner.export_inputs({**data, "batch_indexes": torch.ones(n, dtype=torch.long)})
 
 
 @pytest.mark.realdata

@@ -133,20 +133,12 @@ def test_bad_backends_are_refused_by_name(tmp_path):
 @pytest.mark.slow
 def test_pose_v3_in_onnxruntime_keeps_the_eager_inliers_on_a_real_pair(data_dir, tmp_path):
     # the shipped weight's 597-node graph with side information, end to end through the dict API
-    from tests.test_ecosystem import _fox_putatives
+    from tests.test_ecosystem import fox_refiner_input
 
-    e, put = _fox_putatives(data_dir, 2000)
-    px = torch.from_numpy(put["pixels"]).float()
-    data = {
-        "keypoints0": px[:, :2],
-        "keypoints1": px[:, 2:],
-        "K0": torch.from_numpy(e.K0)[None],
-        "K1": torch.from_numpy(e.K1)[None],
-        "ratio": torch.from_numpy(put["ratio"]).float(),
-        "mutual": torch.from_numpy(put["mutual"]).float(),
-    }
+    data = fox_refiner_input(data_dir, 2000)
     eager = LMCRefiner.from_pretrained("pose-v3")
     onnx = LMCRefiner.from_pretrained("pose-v3").set_backend("onnxruntime", cache_dir=tmp_path)
     a, b = eager(data), onnx(data)
     torch.testing.assert_close(b["inlier_logits"], a["inlier_logits"], atol=5e-4, rtol=1e-4)
-    assert (a["inliers"] != b["inliers"]).float().mean() < 0.005 and 0 < int(a["inliers"].sum()) < len(px)
+    n = len(data["keypoints0"])
+    assert (a["inliers"] != b["inliers"]).float().mean() < 0.005 and 0 < int(a["inliers"].sum()) < n
