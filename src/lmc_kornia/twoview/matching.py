@@ -18,7 +18,9 @@ import torch
 from kornia.feature import match_mnn, match_nn
 from torch import Tensor
 
+from lmc_kornia.adapters import lightglue_features, lightglue_for_disk
 from lmc_kornia.model.features import features_for_matches
+from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.twoview.features import detect
 
 MATCHERS = ("nn", "mnn", "snn", "lightglue")
@@ -29,9 +31,7 @@ def _lightglue(weights_dir: str | None, filter_threshold: float) -> Any:
     """kornia's DISK-LightGlue with local weights (cached per folder and threshold)."""
     key = (weights_dir, float(filter_threshold))
     if key not in _LIGHTGLUE:
-        from lmc_kornia.adapters import disk_lightglue
-
-        _LIGHTGLUE[key] = disk_lightglue(weights_dir, filter_threshold)[1]
+        _LIGHTGLUE[key] = lightglue_for_disk(weights_dir, filter_threshold)
     return _LIGHTGLUE[key]
 
 
@@ -49,8 +49,6 @@ def lightglue_matches(
         ``idx`` (n, 2), ``match_scores`` (n,) LightGlue's confidences, ``ratio`` (n,) and
         ``mutual`` (n,) bool of each match from the descriptors, ``dist`` (n,) descriptor distance.
     """
-    from lmc_kornia.model.side import descriptor_cues
-
     if not 0.0 <= float(filter_threshold) <= 1.0:
         raise ValueError(f"LightGlue's filter_threshold must be in [0, 1], got {filter_threshold}")
     d0, d1 = attr0["desc"].float(), attr1["desc"].float()
@@ -62,17 +60,10 @@ def lightglue_matches(
             "mutual": np.zeros(0, bool),
             "dist": np.zeros(0),
         }
-    feats = []
-    for attr, d, hw in ((attr0, d0, hw0), (attr1, d1, hw1)):
-        h, w = (float(v) for v in np.asarray(hw).reshape(2))
-        size = torch.tensor([[w, h]])  # LightGlue's order (W, H)
-        feats.append(
-            {
-                "keypoints": attr["xy"].float()[None],
-                "descriptors": d[None],
-                "image_size": size,
-            }
-        )
+    feats = [
+        lightglue_features(attr["xy"].float(), d, *(float(v) for v in np.asarray(hw).reshape(2)))
+        for attr, d, hw in ((attr0, d0, hw0), (attr1, d1, hw1))
+    ]
     with torch.inference_mode():
         out = _lightglue(weights_dir, filter_threshold)({"image0": feats[0], "image1": feats[1]})
     idx = out["matches"][0].long()
