@@ -113,12 +113,11 @@ def build_pruners(cfg: DictConfig, pose: PairPose) -> dict[str, Pruner]:
     if unknown:
         raise ValueError(f"unknown pruners {unknown}; known: {known}")
     runtime = {"pose": pose}
+    root = cfg.copy()  # each pruner's ${...} settings resolve against the command's config
+    OmegaConf.set_struct(root, False)
     out: dict[str, Pruner] = {}
     for name in cfg.pruners:
-        node = OmegaConf.load(str(resources.files("lmc_kornia.conf") / "pruner" / f"{name}.yaml"))
-        root = cfg.copy()
-        OmegaConf.set_struct(root, False)
-        root["_pruner_"] = node  # its ${...} settings resolve against the command's config
+        root["_pruner_"] = OmegaConf.load(str(resources.files("lmc_kornia.conf") / "pruner" / f"{name}.yaml"))
         spec = OmegaConf.to_container(root["_pruner_"], resolve=True)
         assert isinstance(spec, dict)
         given = {k: runtime[k] for k in spec.pop("_runtime_", [])}
