@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -227,7 +228,7 @@ def _pose_err(res, pair):
 
 def test_estimators_and_presets():
     from lmc_kornia.data.datasets.synthetic import sample_pair
-    from lmc_kornia.twoview.estimators import OpenCVEstimator, PairPose, make_estimator, preset_threshold
+    from lmc_kornia.twoview.estimators import OpenCVEstimator, PairPose, preset_threshold
 
     pair = sample_pair(3)
     good = pair["labels"] > 0
@@ -250,7 +251,7 @@ def test_estimators_and_presets():
         res = est(pts, pts + 0.01)
         assert not res["success"] and res["R"] is None and res["inliers"].shape == (len(pts),)
     with pytest.raises(ValueError, match="method must be one of"):
-        make_estimator("lo-ransac")
+        OpenCVEstimator("lo-ransac")
     with pytest.raises(ValueError, match="preset"):
         preset_threshold("kitti")
 
@@ -329,3 +330,50 @@ def test_every_pruner_is_built_from_its_yaml_and_takes_the_top_level_settings():
     assert built["ratio"].threshold == 0.7 and built["lmf"].kw["k_e"] == 64
     assert built["lmcnet"].refiner.prefilter == "none"  # pose-v2, the default checkpoint
     assert built["ransac_only"].pose is not None
+
+
+class _FixedPose:
+    """A stand-in estimator class built from config: the registry needs no list to extend."""
+
+    def __init__(self, angle_deg: float = 0.0) -> None:
+        self.angle = angle_deg
+
+    def __call__(self, x0, x1, threshold=None, confidence=None):
+        return {
+            "success": True,
+            "R": np.eye(3),
+            "t": np.array([1.0, 0, 0]),
+            "inliers": np.ones(len(x0), bool),
+        }
+
+
+def test_every_estimator_is_built_from_its_yaml_and_a_new_one_needs_only_a_class():
+    # #28: conf/estimator/<name>.yaml holds _target_ and the class's settings; eval.yaml the preset
+    from lmc_kornia.cli.evaluate import POSE_KEYS, build_pose
+    from lmc_kornia.twoview.estimators import OpenCVEstimator, PoselibEstimator
+
+    folder = resources.files("lmc_kornia.conf") / "estimator"
+    names = sorted(p.name.removesuffix(".yaml") for p in folder.iterdir() if p.name.endswith(".yaml"))
+    assert names == ["poselib", "ransac", "usac_magsac"]
+    for name in names:
+        cfg = _cfg([f"estimator={name}", "estimator.preset=yfcc", "estimator.threshold=2e-3"])
+        try:
+            pose = build_pose(cfg)
+        except ValueError as err:  # poselib not installed: named, not a TypeError
+            assert name == "poselib" and "pip install poselib" in str(err)
+            continue
+        assert pose.preset == "yfcc" and pose.threshold == 2e-3
+        est = pose.estimator
+        assert isinstance(est, PoselibEstimator if name == "poselib" else OpenCVEstimator)
+        if name != "poselib":
+            assert est.method == name and est.max_iters == 10000 and est.seed == 0
+    cfg = _cfg([])
+    cfg.estimator = {
+        **{k: cfg.estimator[k] for k in POSE_KEYS},
+        "_target_": f"{__name__}._FixedPose",
+        "angle_deg": 3,
+    }
+    pose = build_pose(cfg)
+    assert isinstance(pose.estimator, _FixedPose) and pose.estimator.angle == 3
+    with pytest.raises(ValueError, match="unexpected keyword argument 'iters'"):
+        build_pose(_cfg(["+estimator.iters=5"]))

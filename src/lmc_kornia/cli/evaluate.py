@@ -1,39 +1,10 @@
 """``python -m lmc_kornia.evaluate`` (or ``lmc-eval``): every pruner on the same matches.
 
-A thin command: it composes ``conf/eval.yaml``, builds the library objects and calls them.
-Stages:
-
-1. **input**: ``pairs_file=`` a SuperGlue pairs file and ``image_dir=`` its images (features and
-   matches computed here, :func:`lmc_kornia.evaluation.records.pairs_file_records`), or
-   ``data=<config>``: the test split of a data config (``synthetic``, ``mismatch`` (the
-   mismatch-removal benchmark with per-match labels), ``detrac``/``pairs``/``scenes`` (caches of
-   ``python -m lmc_kornia.prepare``), ``yfcc``/``sun3d`` (OANet dumps)).
-2. **features** (``features=sift|kornia_sift|disk``) and **matching** (``matching.matcher=nn``
-   as the reference, ``mnn``, ``snn``, or ``lightglue`` after ``features=disk``: its confidences
-   become the records' ``match_scores``, ``matching.filter_threshold`` its threshold), for
-   ``pairs_file`` only; both cached in HDF5 under
-   ``cache_dir`` (:class:`~lmc_kornia.evaluation.stage_cache.StageCache`), so a second run (a new
-   pruner, another estimator) reuses them; ``results.json`` reports what was computed and read.
-3. **pruners** (``pruners=[none,ratio,lmf,lmcnet]``, :mod:`lmc_kornia.twoview.pruners`): ``none``,
-   ``oracle``, ``ratio`` (``ratio.threshold``), ``mutual``, ``gms`` (OpenCV contrib), ``adalam``,
-   ``ransac_only``, ``lmf`` and ``lmcnet`` (``checkpoint=`` a weight name or a path).
-4. **estimator** (``estimator=ransac|usac_magsac|poselib``, pairs with a pose,
-   :mod:`lmc_kornia.twoview.estimators`) with the reference's presets ``estimator.preset=sun3d``
-   (1e-3 in normalised coordinates, confidence 0.99) or ``yfcc`` (1 px at a 1600 px long side,
-   0.99999).
-5. **metrics** (:mod:`lmc_kornia.evaluation.report`): pose AUC@5/10/20 of max(R, t) error (exact
-   integral, t sign removed), OANet's ``map@5/10/20``, precision/recall/F1 of the kept matches
-   (pose data: mean point-to-epipolar-line distance < ``label_threshold_px``; benchmark labels
-   where given; label 0 ignored; 0-match pairs counted apart), kept count, time per pair.
-
-Scale-out: ``shard=i/n`` scores every n-th pair from the i-th (features and matches only for
-those; a SLURM array or several machines run ``0/n ... n-1/n``), ``merge=[dir, ...]`` joins
-their ``results.json`` into the report one run would write (same per-pair rows, same summary).
-
-Outputs in ``output_dir``: ``results.json`` (per pruner every metric and the per-pair values; a
-pose error of ``null`` is a failed estimate, counted as an infinite error), ``results.md`` (the
-table, also printed), ``pose_accuracy.png``, ``matches/<pair>_<pruner>.png`` for ``visualize``
-pairs, and with ``+eval_experiment=robustness`` the outlier study (``robustness.json``/``.png``).
+A thin command: it composes ``conf/eval.yaml``, builds the input records (``pairs_file=`` images
+with features and matches computed and cached here, or ``data=`` a data config's test split), the
+pruners (``conf/pruner/``), the estimator (``conf/estimator/``) and reports pose AUC, mAP and
+precision/recall/F1 in ``output_dir`` (``results.json``, ``results.md``, figures). Sharding
+(``shard=i/n``, ``merge=``) and every option: docs/evaluation.md.
 
 Examples::
 
@@ -41,8 +12,6 @@ Examples::
         "pruners=[none,ratio,adalam,ransac_only,lmf,lmcnet]" checkpoint=pose-v2
     python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift "pruners=[none,oracle,lmf,adalam]"
     python -m lmc_kornia.evaluate +eval_experiment=robustness checkpoint=outputs/train/<run>/lmc_refiner.pt
-    python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift shard=0/2 output_dir=part0
-    python -m lmc_kornia.evaluate data=mismatch data.root=rs_mismatch_sift shard=1/2 output_dir=part1
     python -m lmc_kornia.evaluate "merge=[part0,part1]" output_dir=all
 """
 
@@ -76,7 +45,7 @@ from lmc_kornia.evaluation.stage_cache import StageCache
 from lmc_kornia.files import write_text_atomic
 from lmc_kornia.runtime import match_threads_to_cpus, resolve_device, tune_malloc
 from lmc_kornia.twoview.drawing import draw_matches
-from lmc_kornia.twoview.estimators import PairPose, make_estimator
+from lmc_kornia.twoview.estimators import PairPose
 from lmc_kornia.twoview.pruners import KeepAll, LMCNetPruner, Pruner, Record
 
 log = logging.getLogger(__name__)
@@ -86,15 +55,30 @@ def _plain(node: Any) -> Any:
     return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
 
 
+#: keys of ``cfg.estimator`` that are the pair's threshold (:class:`PairPose`) or a pruner's, not
+#: the estimator class's own (eval.yaml sets them for every ``estimator=``)
+POSE_KEYS = ("preset", "threshold", "confidence", "yfcc_threshold_px", "f_threshold_px")
+
+
 def build_pose(cfg: DictConfig) -> PairPose:
-    """The robust estimator of ``cfg.estimator`` with its threshold preset."""
-    est = cfg.estimator
+    """The robust estimator of ``conf/estimator/<name>.yaml`` (its ``_target_`` called with the
+    file's other settings) with the pair's threshold preset; a new estimator is a class and a yaml.
+
+    Raises:
+        ValueError: an estimator that cannot be built (a wrong setting, poselib not installed),
+            named with the setting.
+    """
+    spec = _plain(cfg.estimator)
+    target = spec.pop("_target_", None)
+    if not target:
+        raise ValueError("estimator: no _target_ (choose one of conf/estimator/: estimator=ransac|...)")
+    try:
+        # the class called directly (not hydra's instantiate): its ValueErrors reach the user as they are
+        estimator = get_class(target)(**{k: v for k, v in spec.items() if k not in POSE_KEYS})
+    except (ImportError, TypeError) as err:
+        raise ValueError(f"estimator ({target}): {err}") from err
     return PairPose(
-        make_estimator(est.method, max_iters=est.max_iters, seed=est.seed),
-        est.preset,
-        est.threshold,
-        est.confidence,
-        est.yfcc_threshold_px,
+        estimator, spec["preset"], spec["threshold"], spec["confidence"], spec["yfcc_threshold_px"]
     )
 
 
@@ -176,22 +160,11 @@ def check_config(cfg: DictConfig) -> None:
     from lmc_kornia.twoview.matching import MATCHERS
 
     resolve_device(cfg.device)  # an unknown device, or CUDA where there is none, named now
-    methods = ("ransac", "usac_magsac", "poselib")
-    if cfg.estimator.method not in methods:
-        raise ValueError(f"estimator.method must be one of {list(methods)}, got {cfg.estimator.method!r}")
-    if cfg.estimator.method == "poselib":
-        try:
-            import poselib  # noqa: F401
-        except ImportError as err:
-            raise ValueError(
-                "estimator.method=poselib needs the poselib package (pip install poselib)"
-            ) from err
+    build_pose(cfg)  # the estimator and its preset (a wrong method, no poselib) named now
     if cfg.get("robustness") and cfg.shard:
         raise ValueError(
             "+eval_experiment=robustness does not shard (merge= joins the per-pair rows only): run it whole"
         )
-    if cfg.estimator.preset not in ("yfcc", "sun3d"):
-        raise ValueError(f"estimator.preset must be yfcc or sun3d, got {cfg.estimator.preset!r}")
     if cfg.pairs_file:
         if cfg.features.detector not in DETECTORS:
             raise ValueError(

@@ -1,20 +1,10 @@
 """Robust relative-pose estimators behind one interface (glue-factory's ``solver`` slot).
 
-An estimator is called on calibrated matches ``x0``, ``x1`` :math:`(n, 2)` (normalised camera
-coordinates) and returns ``{"success": bool, "R": (3, 3), "t": (3,), "inliers": (n,) bool}``
-(``R``, ``t`` of ``X_1 = R X_0 + t``, ``t`` of unit norm; ``R``/``t`` None when it failed):
-
-- :class:`OpenCVEstimator`: ``cv2.findEssentialMat`` (``method="ransac"`` or
-  ``"usac_magsac"``), then ``cv2.recoverPose`` on **every** essential matrix it returns (the
-  5-point solver can leave up to ten; each is scored by its cheirality-consistent inliers and the
-  best kept);
-- :class:`PoselibEstimator`: ``poselib.estimate_relative_pose`` with identity cameras (the
-  optional ``poselib`` package).
-
-:func:`preset_threshold` gives the reference's two presets: ``sun3d`` (1e-3 in normalised
-coordinates, confidence 0.99) and ``yfcc`` (1 px once the image is rescaled to a 1600 px long
-side, confidence 0.99999). :func:`calibrated` and :class:`PairPose` apply them to the records the
-evaluation scores.
+An estimator is called on calibrated matches ``x0``, ``x1`` :math:`(n, 2)` and returns
+``{"success", "R", "t", "inliers"}`` (``X_1 = R X_0 + t``, unit ``t``; None when it failed):
+:class:`OpenCVEstimator` (``findEssentialMat``, ``recoverPose`` on every candidate E) and
+:class:`PoselibEstimator`. :func:`preset_threshold` gives the reference's ``sun3d`` and ``yfcc``
+thresholds; ``evaluate`` builds an estimator from ``conf/estimator/<name>.yaml``.
 """
 
 from __future__ import annotations
@@ -75,7 +65,7 @@ class OpenCVEstimator:
         seed: int | None = 0,
     ) -> None:
         if method not in self.METHODS:
-            raise ValueError(f"OpenCV estimator method must be one of {list(self.METHODS)}, got {method!r}")
+            raise ValueError(f"estimator.method must be one of {list(self.METHODS)}, got {method!r}")
         self.method, self.threshold, self.confidence = method, threshold, confidence
         self.max_iters, self.seed = max_iters, seed
 
@@ -150,23 +140,6 @@ class PoselibEstimator:
             "t": np.array(pose.t, np.float64).ravel(),
             "inliers": inl,
         }
-
-
-def make_estimator(
-    method: str,
-    threshold: float = 1e-3,
-    confidence: float = 0.99,
-    max_iters: int = 10000,
-    seed: int | None = 0,
-) -> Estimator:
-    """An estimator by name: ``ransac``, ``usac_magsac`` (OpenCV, reseeded with ``seed``) or ``poselib``."""
-    if method == "poselib":
-        return PoselibEstimator(threshold, confidence, max_iters)
-    if method not in OpenCVEstimator.METHODS:
-        raise ValueError(
-            f"estimator method must be one of {[*OpenCVEstimator.METHODS, 'poselib']}, got {method!r}"
-        )
-    return OpenCVEstimator(method, threshold, confidence, max_iters, seed)
 
 
 def preset_threshold(

@@ -1,9 +1,6 @@
-# OpenCV findEssentialMat (RANSAC) + recoverPose on every candidate E
-method: ransac
-preset: sun3d             # sun3d: 1e-3 normalised, conf 0.99 | yfcc: 1 px at a 1600 px long side, conf 0.99999
-threshold: null           # override the preset's threshold (normalised coordinates)
-confidence: null
-yfcc_threshold_px: 1.0
-f_threshold_px: 3.0       # ransac_only without intrinsics: fundamental-matrix RANSAC threshold (pixels)
+# OpenCV findEssentialMat (RANSAC) + recoverPose on every candidate E. The pair's threshold
+# (estimator.preset / threshold / confidence / yfcc_threshold_px) is set in eval.yaml for every estimator
+_target_: lmc_kornia.twoview.estimators.OpenCVEstimator
+method: ransac            # ransac | usac_magsac (OpenCV's flag)
 max_iters: 10000
-seed: 0                   # OpenCV's RNG reset before every estimate (null: not; poselib: unused)
+seed: 0                   # OpenCV's RNG reset before every estimate (null: not)
