@@ -43,23 +43,23 @@ def test_eigenpairs_span_the_dense_subspace(reference_dir, method):
     torch.testing.assert_close(_projector(u), _projector(u_d), atol=1e-5, rtol=0)
 
 
-def test_laplacian_reference_form_and_textbook_form():
-    xs = torch.rand(1, 50, 4, dtype=torch.float64)
+def test_laplacian_reference_form_and_textbook_form(device):
+    xs = torch.rand(1, 50, 4, dtype=torch.float64, device=device)
     ref = graph_laplacian(xs, laplacian="reference").to_dense()[0]
     txt = graph_laplacian(xs, laplacian="normalized").to_dense()[0]
     adj = -(ref - torch.diag(torch.diag(ref)))
-    torch.testing.assert_close(ref.sum(1), torch.zeros(50, dtype=torch.float64), atol=1e-12, rtol=0)
-    torch.testing.assert_close(txt, torch.eye(50, dtype=torch.float64) - adj)
+    torch.testing.assert_close(ref.sum(1), ref.new_zeros(50), atol=1e-12, rtol=0)
+    torch.testing.assert_close(txt, torch.eye(50, dtype=torch.float64, device=device) - adj)
     torch.testing.assert_close(ref, ref.T)
     assert torch.linalg.eigvalsh(ref).min() > -1e-10
 
 
-def test_graph_follows_the_reference_recipe():
+def test_graph_follows_the_reference_recipe(device):
     """Dense re-derivation of steps 1-5 of the reference graph on a small problem."""
-    xs = torch.rand(1, 30, 4, dtype=torch.float64)
+    xs = torch.rand(1, 30, 4, dtype=torch.float64, device=device)
     d2 = torch.cdist(xs[0], xs[0]) ** 2
     idx = d2.topk(9, largest=False).indices
-    w = torch.zeros(30, 30, dtype=torch.float64)
+    w = torch.zeros(30, 30, dtype=torch.float64, device=device)
     w.scatter_(1, idx, torch.exp(-d2.gather(1, idx) / 0.01).clamp_min(0.05))
     w.fill_diagonal_(0)
     a = (w + w.T) / 2
@@ -69,13 +69,13 @@ def test_graph_follows_the_reference_recipe():
     torch.testing.assert_close(graph_laplacian(xs).to_dense()[0], expected)
 
 
-def test_knn_includes_self_and_ignores_padding():
-    xs = torch.rand(2, 20, 4)
-    mask = torch.ones(2, 20, dtype=torch.bool)
+def test_knn_includes_self_and_ignores_padding(device):
+    xs = torch.rand(2, 20, 4, device=device)
+    mask = torch.ones(2, 20, dtype=torch.bool, device=device)
     mask[1, 12:] = False
     idx, d2, valid = knn_graph(xs, 8, mask)
     assert idx.shape == (2, 20, 9)
-    assert (idx[:, :, 0] == torch.arange(20)).all()
+    assert (idx[:, :, 0] == torch.arange(20, device=device)).all()
     assert (d2[:, :, 0] == 0).all()
     assert not (valid[1, :12] & (idx[1, :12] >= 12)).any()
     assert not valid[1, 12:].any()
@@ -104,16 +104,16 @@ def test_kdtree_and_brute_force_neighbours_agree(monkeypatch, backend):
             torch.testing.assert_close(a, b)
 
 
-def test_proposition_1_full_spectrum_equals_solve_and_minimises_objective():
+def test_proposition_1_full_spectrum_equals_solve_and_minimises_objective(device):
     torch.manual_seed(0)
-    xs = torch.rand(1, 80, 4, dtype=torch.float64)
+    xs = torch.rand(1, 80, 4, dtype=torch.float64, device=device)
     m = xs[..., 2:] - xs[..., :2]
     eta = 7.0
     lap = graph_laplacian(xs)
     big_l = lap.to_dense()[0]
     lam, u = laplacian_eigenpairs(lap, 80, method="dense")
     s_eig = spectral_smooth(m, lam, u, eta)
-    s_direct = torch.linalg.solve(torch.eye(80, dtype=torch.float64) + eta * big_l, m[0])
+    s_direct = torch.linalg.solve(torch.eye(80, dtype=torch.float64, device=device) + eta * big_l, m[0])
     s_cg = solve_smooth(m, lap, eta, tol=1e-12)
     torch.testing.assert_close(s_eig[0], s_direct, atol=1e-10, rtol=0)
     torch.testing.assert_close(s_cg[0], s_direct, atol=1e-9, rtol=0)
@@ -127,27 +127,27 @@ def test_proposition_1_full_spectrum_equals_solve_and_minimises_objective():
             assert objective(s_eig[0] + scale * torch.randn_like(s_direct)) > best
 
 
-def test_spectral_smooth_eta_batched_and_gradients():
-    xs = torch.rand(2, 100, 4, dtype=torch.float64)
+def test_spectral_smooth_eta_batched_and_gradients(device):
+    xs = torch.rand(2, 100, 4, dtype=torch.float64, device=device)
     lam, u = laplacian_eigs(xs, 16)
-    f = torch.randn(2, 100, 3, dtype=torch.float64, requires_grad=True)
-    eta = torch.tensor(5.0, dtype=torch.float64, requires_grad=True)
+    f = torch.randn(2, 100, 3, dtype=torch.float64, device=device, requires_grad=True)
+    eta = torch.tensor(5.0, dtype=torch.float64, device=device, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f, e: spectral_smooth(f, lam, u, e), (f, eta))
-    per_item = spectral_smooth(f, lam, u, torch.tensor([1.0, 5.0], dtype=torch.float64))
+    per_item = spectral_smooth(f, lam, u, torch.tensor([1.0, 5.0], dtype=torch.float64, device=device))
     torch.testing.assert_close(per_item[1], spectral_smooth(f[1:], lam[1:], u[1:], 5.0)[0])
 
 
-def test_solve_variant_gradcheck_including_eta():
-    xs = torch.rand(2, 25, 4, dtype=torch.float64)
+def test_solve_variant_gradcheck_including_eta(device):
+    xs = torch.rand(2, 25, 4, dtype=torch.float64, device=device)
     lap = graph_laplacian(xs)
-    f = torch.randn(2, 25, 2, dtype=torch.float64, requires_grad=True)
-    eta = torch.tensor(3.0, dtype=torch.float64, requires_grad=True)
+    f = torch.randn(2, 25, 2, dtype=torch.float64, device=device, requires_grad=True)
+    eta = torch.tensor(3.0, dtype=torch.float64, device=device, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f, e: solve_smooth(f, lap, e, tol=1e-13), (f, eta))
 
 
-def test_padded_batch_eigenpairs_equal_alone():
-    xs = torch.rand(2, 700, 4, dtype=torch.float64)
-    mask = torch.ones(2, 700, dtype=torch.bool)
+def test_padded_batch_eigenpairs_equal_alone(device):
+    xs = torch.rand(2, 700, 4, dtype=torch.float64, device=device)
+    mask = torch.ones(2, 700, dtype=torch.bool, device=device)
     mask[1, 450:] = False
     xs[1, 450:] = float("nan")
     lam, u = laplacian_eigs(xs, 24, mask=mask)
@@ -158,19 +158,21 @@ def test_padded_batch_eigenpairs_equal_alone():
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 5, 9, 20])
-def test_small_n_gives_fewer_pairs(n):
-    xs = torch.rand(1, n, 4)
+def test_small_n_gives_fewer_pairs(n, device):
+    xs = torch.rand(1, n, 4, device=device)
     lam, u = laplacian_eigs(xs, k_e=32)
     assert lam.shape == (1, 32) and u.shape == (1, n, 32)
     assert torch.isfinite(lam).all() and torch.isfinite(u).all()
     if n:
         assert (u[0, :, n:] == 0).all()
-        torch.testing.assert_close(u[0, :, :n].T @ u[0, :, :n], torch.eye(n), atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            u[0, :, :n].T @ u[0, :, :n], torch.eye(n, device=device), atol=1e-5, rtol=0
+        )
 
 
-def test_degenerate_inputs_are_finite():
-    same_points = torch.zeros(1, 50, 4)
-    same_motion = torch.rand(1, 50, 4)
+def test_degenerate_inputs_are_finite(device):
+    same_points = torch.zeros(1, 50, 4, device=device)
+    same_motion = torch.rand(1, 50, 4, device=device)
     same_motion[..., 2:] = same_motion[..., :2] + 0.1
     for xs in (same_points, same_motion):
         lam, u = laplacian_eigs(xs, 16)
@@ -211,11 +213,11 @@ def test_unconverged_eigenpairs_warn():
         laplacian_eigenpairs(lap, 16, method="chebyshev", max_iter=1, degree=2, tol=1e-14)
 
 
-def test_mixed_batch_takes_dense_and_chebyshev_paths_like_items_alone():
+def test_mixed_batch_takes_dense_and_chebyshev_paths_like_items_alone(device):
     # item 0 (700 rows) goes to the Chebyshev solver, item 1 (150 rows) to the dense eigh:
     # the sub-batch selection must hand each solver exactly its own block of L
-    xs = torch.rand(3, 700, 4, dtype=torch.float64)
-    mask = torch.ones(3, 700, dtype=torch.bool)
+    xs = torch.rand(3, 700, 4, dtype=torch.float64, device=device)
+    mask = torch.ones(3, 700, dtype=torch.bool, device=device)
     mask[1, 150:] = False
     mask[2, 520:] = False
     lap = graph_laplacian(xs, mask=mask, dtype=torch.float64)

@@ -93,9 +93,9 @@ def test_padded_batch_equals_items_alone(spectral, dtype, device):
             torch.testing.assert_close(batched[i, :s], alone[0], atol=tol, rtol=tol)
 
 
-def test_float32_and_float64_agree():
-    net = _small_net()
-    xs = torch.rand(2, 200, 4, dtype=torch.float64)
+def test_float32_and_float64_agree(device):
+    net = _small_net().to(device)
+    xs = torch.rand(2, 200, 4, dtype=torch.float64, device=device)
     with torch.no_grad():
         a = net.double()(xs)
         b = net.float()(xs.float())
@@ -112,14 +112,14 @@ def test_eta_receives_gradients_and_training_step_is_finite(device):
 
 
 @pytest.mark.parametrize("train", [True, False])
-def test_biases_that_cancel_are_left_out_exactly(train):
+def test_biases_that_cancel_are_left_out_exactly(train, device):
     # ContextNorm's first convolution feeds an instance norm and the clustering's pooling
     # convolution a softmax over N: their biases change nothing, so they are not added (and
     # frozen). Applying them, with large random values, must give the same logits
     from lmc_kornia.model.ops import Conv1x1
 
     torch.manual_seed(0)
-    net = LMCNet().double().train(train)
+    net = LMCNet().double().train(train).to(device)
     cancelling = [m for m in net.modules() if isinstance(m, Conv1x1) and m.bias_cancels]
     assert len(cancelling) == 21  # 4 blocks x (2 ContextNorm + 2 CR-Layer filters + 1 clustering) + input
     with torch.no_grad():
@@ -130,8 +130,8 @@ def test_biases_that_cancel_are_left_out_exactly(train):
     assert all(
         k in net.state_dict() for k in ("blocks.0.cn0.unit1.conv.bias", "blocks.0.cluster.down.conv.bias")
     )
-    xs = torch.rand(2, 300, 4, dtype=torch.float64)
-    mask = torch.ones(2, 300, dtype=torch.bool)
+    xs = torch.rand(2, 300, 4, dtype=torch.float64, device=device)
+    mask = torch.ones(2, 300, dtype=torch.bool, device=device)
     mask[1, 220:] = False
     # the eigenpairs once (a solve to 1e-6 may round into another number of rounds between calls)
     eig = laplacian_eigs(xs, 32)
@@ -176,11 +176,11 @@ class CRLayerEta:
 
 
 @pytest.mark.parametrize("use_lc,use_cr", [(False, False), (False, True), (True, False)])
-def test_ablations_build_and_run(use_lc, use_cr):
-    net = _small_net(use_lc=use_lc, use_cr=use_cr)
+def test_ablations_build_and_run(use_lc, use_cr, device):
+    net = _small_net(use_lc=use_lc, use_cr=use_cr).to(device)
     full = _small_net()
     with torch.no_grad():
-        out = net(torch.rand(1, 50, 4))
+        out = net(torch.rand(1, 50, 4, device=device))
     assert out.shape == (1, 50) and torch.isfinite(out).all()
     n_ablated = sum(p.numel() for p in net.parameters())
     n_full = sum(p.numel() for p in full.parameters())
@@ -188,24 +188,24 @@ def test_ablations_build_and_run(use_lc, use_cr):
     assert any(k.endswith(".eta") for k, _ in net.named_parameters()) == use_cr
 
 
-def test_any_number_of_blocks_and_k_e():
-    net = LMCNet(num_blocks=1, k_e=4, channels=8, clusters=4).eval()
+def test_any_number_of_blocks_and_k_e(device):
+    net = LMCNet(num_blocks=1, k_e=4, channels=8, clusters=4).eval().to(device)
     with torch.no_grad():
-        assert net(torch.rand(1, 30, 4)).shape == (1, 30)
+        assert net(torch.rand(1, 30, 4, device=device)).shape == (1, 30)
 
 
 @pytest.mark.parametrize("n", [0, 1, 3, 8, 9])
-def test_small_and_empty_inputs(n):
-    net = _small_net()
+def test_small_and_empty_inputs(n, device):
+    net = _small_net().to(device)
     with torch.no_grad():
-        out = net(torch.rand(2, n, 4))
+        out = net(torch.rand(2, n, 4, device=device))
     assert out.shape == (2, n) and torch.isfinite(out).all()
 
 
-def test_degenerate_inputs_give_finite_logits():
-    net = _small_net()
-    same = torch.zeros(1, 40, 4)
-    motion = torch.rand(1, 40, 4)
+def test_degenerate_inputs_give_finite_logits(device):
+    net = _small_net().to(device)
+    same = torch.zeros(1, 40, 4, device=device)
+    motion = torch.rand(1, 40, 4, device=device)
     motion[..., 2:] = motion[..., :2] + 0.3
     with torch.no_grad():
         for xs in (same, motion):
@@ -233,14 +233,14 @@ def test_bad_inputs_raise_clear_errors():
         full(torch.rand(1, 10, 4), image_feats=torch.rand(1, 10, 100), geom_feats=torch.rand(1, 10, 2))
 
 
-def test_masked_batch_norm_equals_batch_norm_on_real_rows():
+def test_masked_batch_norm_equals_batch_norm_on_real_rows(device):
     from lmc_kornia.model.norms import MaskedBatchNorm
 
     torch.manual_seed(0)
-    x = torch.randn(3, 5, 40, dtype=torch.float64)
-    mask = torch.rand(3, 40) > 0.3
-    ours = MaskedBatchNorm(5).double().train()
-    ref = torch.nn.BatchNorm1d(5).double().train()
+    x = torch.randn(3, 5, 40, dtype=torch.float64, device=device)
+    mask = torch.rand(3, 40, device=device) > 0.3
+    ours = MaskedBatchNorm(5).double().train().to(device)
+    ref = torch.nn.BatchNorm1d(5).double().train().to(device)
     with torch.no_grad():
         ours.weight.uniform_()
         ref.weight.copy_(ours.weight)
@@ -270,18 +270,18 @@ def _lc_reference(lc: LCLayer, x, idx, valid, training=False):
     return F.conv1d(h, lc.up.weight, lc.up.bias)
 
 
-def test_lc_layer_folded_eval_path_equals_the_plain_mlp():
+def test_lc_layer_folded_eval_path_equals_the_plain_mlp(device):
     torch.manual_seed(0)
-    xs = torch.rand(2, 120, 4, dtype=torch.float64)
+    xs = torch.rand(2, 120, 4, dtype=torch.float64, device=device)
     lap = graph_laplacian(xs)
-    lc = LCLayer(16, 8).double()
+    lc = LCLayer(16, 8).double().to(device)
     with torch.no_grad():  # non-trivial running statistics and affine parameters
         lc.mlp_bn.running_mean.uniform_(-1, 1)
         lc.mlp_bn.running_var.uniform_(0.5, 2)
         lc.mlp_bn.weight.uniform_(-2, 2)
         lc.mlp_bn.bias.uniform_(-1, 1)
     lc.eval()
-    x = torch.randn(2, 16, 120, dtype=torch.float64)
+    x = torch.randn(2, 16, 120, dtype=torch.float64, device=device)
     idx, valid = lap.knn_idx, lap.knn_valid.clone()
     valid[1, :, 5:] = False  # some empty slots: left out of the max
     with torch.no_grad():
@@ -296,15 +296,15 @@ def test_lc_layer_folded_eval_path_equals_the_plain_mlp():
         )
 
 
-def test_pointwise_conv_equals_conv1d():
+def test_pointwise_conv_equals_conv1d(device):
     from lmc_kornia.model.ops import Conv1x1
 
     torch.manual_seed(0)
-    ours = Conv1x1(5, 7).double()
-    ref = torch.nn.Conv1d(5, 7, 1).double()
+    ours = Conv1x1(5, 7).double().to(device)
+    ref = torch.nn.Conv1d(5, 7, 1).double().to(device)
     ref.load_state_dict(ours.state_dict())
     for n in (1, 7, 2001):
-        x = torch.randn(3, 5, n, dtype=torch.float64)
+        x = torch.randn(3, 5, n, dtype=torch.float64, device=device)
         torch.testing.assert_close(ours(x), ref(x), atol=1e-12, rtol=1e-12)
 
 

@@ -20,30 +20,32 @@ def _k(b=1):
     return torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]).expand(b, 3, 3)
 
 
-def test_dict_api_with_batch_indexes_equals_score_per_pair(dtype):
-    ref = _refiner().to(dtype)
+def test_dict_api_with_batch_indexes_equals_score_per_pair(dtype, device):
+    ref = _refiner().to(dtype).to(device)
     sizes = [150, 40, 90]
-    k0 = [torch.rand(s, 2, dtype=dtype) * 600 for s in sizes]
-    k1 = [torch.rand(s, 2, dtype=dtype) * 600 for s in sizes]
-    bidx = torch.cat([torch.full((s,), i) for i, s in enumerate(sizes)])
-    perm = torch.randperm(len(bidx))  # kornia does not promise sorted batch indexes
+    k0 = [torch.rand(s, 2, dtype=dtype, device=device) * 600 for s in sizes]
+    k1 = [torch.rand(s, 2, dtype=dtype, device=device) * 600 for s in sizes]
+    bidx = torch.cat([torch.full((s,), i, device=device) for i, s in enumerate(sizes)])
+    perm = torch.randperm(len(bidx), device=device)  # kornia does not promise sorted batch indexes
     data = {
         "keypoints0": torch.cat(k0)[perm],
         "keypoints1": torch.cat(k1)[perm],
         "batch_indexes": bidx[perm],
-        "confidence": torch.rand(len(bidx), dtype=dtype),
-        "K0": _k(3).to(dtype),
-        "K1": _k(3).to(dtype),
+        "confidence": torch.rand(len(bidx), dtype=dtype, device=device),
+        "K0": _k(3).to(dtype).to(device),
+        "K1": _k(3).to(dtype).to(device),
     }
     with torch.no_grad():
         out = ref(data)
     for key in data:
         assert out[key] is data[key]
     assert out["inlier_probs"].shape == (len(bidx),) and out["inliers"].dtype == torch.bool
+    assert out["inlier_probs"].device == data["keypoints0"].device
     tol = 1e-4 if dtype == torch.float32 else 1e-8
+    k = _k().to(dtype).to(device)
     for i, _ in enumerate(sizes):
         with torch.no_grad():
-            alone = ref.score(k0[i][None], k1[i][None], K0=_k().to(dtype), K1=_k().to(dtype))
+            alone = ref.score(k0[i][None], k1[i][None], K0=k, K1=k)
         sel = data["batch_indexes"] == i
         torch.testing.assert_close(
             out["inlier_logits"][sel], alone[0][perm[sel] - sum(sizes[:i])], atol=tol, rtol=tol
@@ -87,23 +89,24 @@ def test_unknown_name_lists_known_names():
         LMCRefiner.from_pretrained("/no/such/file.pt")
 
 
-def test_empty_input_gives_typed_empty_outputs():
-    ref = _refiner()
-    out = ref({"keypoints0": torch.zeros(0, 2), "keypoints1": torch.zeros(0, 2), "K0": _k(), "K1": _k()})
+def test_empty_input_gives_typed_empty_outputs(device):
+    ref = _refiner().to(device)
+    empty = torch.zeros(0, 2, device=device)
+    out = ref({"keypoints0": empty, "keypoints1": empty, "K0": _k().to(device), "K1": _k().to(device)})
     assert out["inlier_probs"].shape == (0,) and out["inliers"].dtype == torch.bool
     assert out["inlier_logits"].dtype == torch.float32
 
 
 @pytest.mark.parametrize("n", [1, 3, 8])
-def test_few_matches_still_scored(n):
-    ref = _refiner()
+def test_few_matches_still_scored(n, device):
+    ref = _refiner().to(device)
     with torch.no_grad():
         out = ref(
             {
-                "keypoints0": torch.rand(n, 2) * 100,
-                "keypoints1": torch.rand(n, 2) * 100,
-                "K0": _k(),
-                "K1": _k(),
+                "keypoints0": torch.rand(n, 2, device=device) * 100,
+                "keypoints1": torch.rand(n, 2, device=device) * 100,
+                "K0": _k().to(device),
+                "K1": _k().to(device),
             }
         )
     assert out["inlier_logits"].shape == (n,) and torch.isfinite(out["inlier_logits"]).all()
