@@ -19,6 +19,9 @@ Usage::
 
     python benchmarks/eval_regimes.py --data ../shared/data --weights pose-v2 pose-v3 \
         --val outputs/prepared/v3_val.h5 --val-internet outputs/prepared/v3_val_internet.h5 --out docs
+    python benchmarks/eval_regimes.py --weights <run>/step500.pt <run>/step1000.pt \
+        --val outputs/prepared/v3_val.h5 --val-internet outputs/prepared/v3_val_internet.h5 \
+        --sets val_scenes val_internet --out <run>/selection      # checkpoint selection
 """
 
 from __future__ import annotations
@@ -55,6 +58,9 @@ def main() -> None:
     ap.add_argument("--max-pairs", type=int, default=None)
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--lightglue", action="store_true", help="add DISK + LightGlue on the image sets")
+    ap.add_argument(
+        "--sets", nargs="+", default=None, help="only these sets (e.g. val_scenes val_internet: to select)"
+    )
     args = ap.parse_args()
     data, runs = Path(args.data), Path(args.runs)
     limit = [f"max_pairs={args.max_pairs}"] if args.max_pairs else []
@@ -69,6 +75,11 @@ def main() -> None:
     for name, path in (("val_scenes", args.val), ("val_internet", args.val_internet)):
         if path:
             sets[name] = ["data=scenes", f"data.test={path}", "data.num_workers=0"]
+    if args.sets:
+        unknown = sorted(set(args.sets) - set(sets))
+        if unknown:
+            raise SystemExit(f"--sets: unknown or not given {unknown}; available: {sorted(sets)}")
+        sets = {k: v for k, v in sets.items() if k in args.sets}
     table: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
     for name, inp in sets.items():
         cached = inp[0].startswith("data=")

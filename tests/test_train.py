@@ -23,7 +23,15 @@ from tests.helpers import CONF, ROOT, TINY, TINY_FILES, quiet_trainer, tiny_cach
 
 EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 # the shipped weights' recipes: they train on prepared caches
-WEIGHT_EXPERIMENTS = {"pose_v1", "pose_sift_v1", "dynamic_v1", "pose_v2", "pose_sift_v2", "pose_v3"}
+WEIGHT_EXPERIMENTS = {
+    "pose_v1",
+    "pose_sift_v1",
+    "dynamic_v1",
+    "pose_v2",
+    "pose_sift_v2",
+    "pose_v3",
+    "pose_v3_fast",
+}
 
 
 def test_every_experiment_is_there():
@@ -55,7 +63,7 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
     if experiment in WEIGHT_EXPERIMENTS:
         cache = tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
         data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
-        if experiment not in ("pose_sift_v1", "pose_v2", "pose_sift_v2", "pose_v3"):
+        if experiment not in ("pose_sift_v1", "pose_v2", "pose_sift_v2", "pose_v3", "pose_v3_fast"):
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES
     else:
@@ -109,6 +117,15 @@ def test_quick_run_writes_checkpoint_refiner_and_summary(tmp_path):
     best = max(saved["threshold_val_f1"], key=saved["threshold_val_f1"].get)
     assert ref.threshold == saved["threshold"] == float(best)
     assert (tmp_path / "csv").is_dir() and (tmp_path / "tensorboard").is_dir()
+    # the best checkpoint as a refiner: the network the run shipped, at a threshold of choice
+    from lmc_kornia.training import refiner_from_checkpoint
+
+    again = refiner_from_checkpoint(saved["best_checkpoint"], threshold=0.5)
+    assert again.threshold == 0.5 and again.normalization == "intrinsics"
+    for k, v in ref.net.state_dict().items():
+        assert torch.equal(again.net.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="not a training checkpoint"):
+        refiner_from_checkpoint(tmp_path / "lmc_refiner.pt")
 
 
 def test_training_pairs_carry_virtual_matches_only_when_the_geometric_loss_can_start(tmp_path):
@@ -458,3 +475,81 @@ def test_init_from_copies_matching_tensors_and_widens_the_geometry_embedding(tmp
     w, v = mine["geom_embed.weight"], theirs["geom_embed.weight"]
     assert torch.equal(w[:, :6], v) and (w[:, 6:] == 0).all()
     assert not any(k.startswith("image_embed") for k in theirs)  # the new embedding stays as built
+
+
+def _batch(seed=0, n=90, side=True):
+    from lmc_kornia.data.datasets.synthetic import SyntheticConfig, sample_pair
+
+    p = sample_pair(seed, SyntheticConfig(mode="static", n_range=(n, n)))
+    xs = torch.as_tensor(p["xs"], dtype=torch.float32)[None]
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        "xs": xs,
+        "mask": torch.ones(1, n, dtype=torch.bool),
+        "labels": torch.as_tensor(p["labels"])[None],
+        "has_pose": torch.zeros(1, dtype=torch.bool),
+    }
+    if side:
+        batch.update(
+            ratio=torch.rand(1, n, generator=g), mutual=(torch.rand(1, n, generator=g) > 0.5).float()
+        )
+    return batch
+
+
+def test_distillation_adds_the_teachers_loss_and_keeps_the_teacher_out_of_the_checkpoint(tmp_path):
+    side = {"side_info": ["ratio", "mutual"]}
+    teacher = LMCRefiner(channels=8, clusters=4, num_blocks=2, k_e=4, **side)
+    path = teacher.save_pretrained(tmp_path / "teacher.pt")
+    conf = {"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4, **side}
+    plain = LMCLightningModule(model=conf, geom_loss_weight=0.0)
+    student = LMCLightningModule(model=conf, geom_loss_weight=0.0, distill_from=str(path), distill_weight=2.0)
+    student.net.load_state_dict(plain.net.state_dict())
+    batch = _batch()
+    with torch.no_grad():
+        extra = float(student.model_step(batch, "train")) - float(plain.model_step(batch, "train"))
+        from lmc_kornia.training.losses import distillation_loss
+
+        expected = 2.0 * float(
+            distillation_loss(student(batch), student._teacher_logits(batch), batch["mask"])
+        )
+    assert extra == pytest.approx(expected, rel=1e-5) and expected > 0
+    assert not any("teacher" in k for k in student.state_dict())
+    assert set(student.state_dict()) == set(plain.state_dict())
+    assert not any(p.requires_grad for p in student._teacher[0].parameters())
+    # the teacher's logits are those of the weight it was loaded from, in eval mode
+    from lmc_kornia.model.side import side_tensor
+
+    with torch.no_grad():
+        sides = side_tensor(side["side_info"], batch, batch["xs"], batch["mask"])
+        ref = teacher.net.eval()(batch["xs"], mask=batch["mask"], side=sides)
+    torch.testing.assert_close(student._teacher_logits(batch), ref)
+
+
+def test_distillation_from_a_teacher_with_other_side_information_is_refused(tmp_path):
+    path = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4).save_pretrained(tmp_path / "t.pt")
+    conf = {"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4, "side_info": ["ratio", "mutual"]}
+    with pytest.raises(ValueError, match="side information"):
+        LMCLightningModule(model=conf, distill_from=str(path))
+
+
+def test_distillation_alone_moves_the_students_logits_towards_the_teachers(tmp_path):
+    torch.manual_seed(0)
+    teacher = LMCRefiner(channels=8, clusters=4, num_blocks=2, k_e=4)
+    path = teacher.save_pretrained(tmp_path / "teacher.pt")
+    conf = {"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4}
+    module = LMCLightningModule(model=conf, distill_from=str(path), distill_weight=1.0)
+    batch = _batch(side=False)
+    batch["labels"] = torch.zeros_like(batch["labels"])  # no labels: the BCE is 0, only the teacher teaches
+    from lmc_kornia.training.losses import distillation_loss
+
+    opt = torch.optim.Adam(module.net.parameters(), lr=3e-3)
+    target = module._teacher_logits(batch)
+    with torch.no_grad():
+        before = float(distillation_loss(module(batch), target, batch["mask"]))
+    for _ in range(30):
+        opt.zero_grad()
+        module.model_step(batch, "train").backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(distillation_loss(module(batch), target, batch["mask"]))
+    assert after < before - 0.01, (before, after)

@@ -111,7 +111,7 @@ def check_checkpoint(ckpt: Any, source: str) -> None:
         raise ValueError(
             f"{source}: a Lightning training checkpoint (to resume training with ckpt_path=), not "
             "a refiner weight: load the run's lmc_refiner.pt, written beside its checkpoints/ "
-            "folder with the tuned threshold"
+            "folder with the tuned threshold, or lmc_kornia.training.refiner_from_checkpoint(path)"
         )
     if "network_state_dict" in ckpt:  # the authors' format: LMCNet.from_official_checkpoint checks it
         return

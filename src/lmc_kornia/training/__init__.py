@@ -1,5 +1,5 @@
-"""Training LMCNet: checkpoints that resume without losing steps (more to come here)."""
+"""Training LMCNet: checkpoints that resume without losing steps, a checkpoint's refiner."""
 
-from lmc_kornia.training.checkpoints import BestCheckpoint, LastCheckpoint
+from lmc_kornia.training.checkpoints import BestCheckpoint, LastCheckpoint, refiner_from_checkpoint
 
-__all__ = ["BestCheckpoint", "LastCheckpoint"]
+__all__ = ["BestCheckpoint", "LastCheckpoint", "refiner_from_checkpoint"]

@@ -1,19 +1,10 @@
 """Checkpoints a training run can always resume from, and a best checkpoint that survives resumes.
 
-- :class:`LastCheckpoint` writes ``last.ckpt``, the latest state, after every validation, every
-  ``every_n_train_steps`` steps, at the end of training and on SIGTERM (after the current
-  batch). Lightning's own ``save_last`` writes it only when a top-k checkpoint is saved, i.e.
-  when the monitored score improves, so a run killed later restarted from an older step. Other
-  exceptions (an error inside a step, Ctrl-C) keep the last ``last.ckpt``: they can come
-  mid-batch, and a state saved then would resume one batch ahead. A step that a validation
-  follows is saved after that validation, never before it: Lightning resumes a state saved at a
-  batch's end past the validation due there, which would then never run. The file is written
-  beside, fsynced and renamed into place: a kill during the write leaves the previous
-  ``last.ckpt`` intact.
-- :class:`BestCheckpoint` is Lightning's ``ModelCheckpoint`` that keeps the best score and path
-  when a run is resumed into another directory (Lightning's forgets them there, so the first
-  validation after the resume became "best" whatever its score), and forgets them, with a
-  warning, when the best checkpoint's file is gone (a ``last.ckpt`` copied away from its run).
+- :class:`LastCheckpoint`: ``last.ckpt`` after every validation (never before one that is due),
+  every ``every_n_train_steps``, at the end and on SIGTERM, written atomically (Lightning's
+  ``save_last`` writes it only when the score improves).
+- :class:`BestCheckpoint`: ``ModelCheckpoint`` keeping its best score and path across a resume
+  into another directory. Why each rule: docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -214,3 +205,30 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def refiner_from_checkpoint(path: str | os.PathLike, threshold: float | None = None) -> Any:
+    """The :class:`~lmc_kornia.LMCRefiner` of a training checkpoint (``checkpoints/*.ckpt``).
+
+    Its network, normalisation and threshold (or ``threshold``), without building the training
+    module (no teacher, no data): to score or ship a checkpoint other than the run's
+    ``lmc_refiner.pt`` (e.g. one step of ``callbacks.model_checkpoint.save_top_k=-1``).
+
+    Raises:
+        ValueError: a file that is not a Lightning checkpoint of :class:`LMCLightningModule`.
+    """
+    from lmc_kornia.model.weights import load_checkpoint_file
+    from lmc_kornia.refiner import LMCRefiner
+
+    ckpt = load_checkpoint_file(path)
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    if not isinstance(hp, dict) or "pytorch-lightning_version" not in ckpt or "model" not in hp:
+        raise ValueError(f"{path}: not a training checkpoint of lmc_kornia.train (checkpoints/*.ckpt)")
+    state = {k.removeprefix("net."): v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
+    refiner = LMCRefiner(
+        threshold=float(hp.get("threshold", 0.95) if threshold is None else threshold),
+        normalization=hp.get("normalization", "intrinsics"),
+        **hp["model"],
+    )
+    refiner.net.load_state_dict(state)
+    return refiner

@@ -8,6 +8,8 @@
   weights ``relu(tanh(logit))``, scored by the symmetric squared epipolar distance of
   ground-truth *virtual* correspondences, clamped at 0.1 (both in
   :mod:`lmc_kornia.twoview.epipolar`).
+- :func:`distillation_loss`: binary cross-entropy against a teacher's inlier probabilities, to
+  train a smaller network from a trained one (knowledge distillation; not in the paper).
 """
 
 from __future__ import annotations
@@ -95,3 +97,28 @@ def geometric_loss(
         0-d loss; finite for degenerate input (those items are skipped with a logged warning).
     """
     return geometric_loss_from_weights(xs, torch.relu(torch.tanh(logits)), virtual, clamp, mask)[0]
+
+
+def distillation_loss(logits: Tensor, teacher_logits: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Binary cross-entropy of the student's logits against the teacher's ``σ(logit)``.
+
+    Args:
+        logits, teacher_logits: :math:`(B, N)`; the teacher's carry no gradient.
+        mask: :math:`(B, N)` real rows.
+
+    Returns:
+        0-d tensor: the mean over real rows of ``BCE(σ(logits), σ(teacher_logits))``, the
+        teacher's soft label of every match, labelled or not (0 for an empty batch). It is
+        smallest (the teacher's entropy) where the student's logits equal the teacher's.
+
+    Example:
+        >>> t = torch.tensor([[3.0, -2.0]])
+        >>> bool(distillation_loss(t, t) < distillation_loss(torch.zeros(1, 2), t))
+        True
+    """
+    target = torch.sigmoid(teacher_logits.detach().to(logits.dtype))
+    per_row = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    if mask is None:
+        return per_row.mean()
+    w = mask.to(per_row.dtype)
+    return (per_row * w).sum() / w.sum().clamp_min(1.0)

@@ -2,9 +2,9 @@
 
 ``loss = L_cls + λ_geom · [step >= geom_loss_start] · L_geom`` with the class-balanced BCE
 and the geometric loss of :mod:`lmc_kornia.training.losses` (λ = 0.5, start at 20k steps in the
-paper). One shared step serves train/val/test; validation scores precision, recall and F1
-at the model's threshold, the pose AUC of the weighted 8-point estimate (no RANSAC), and
-Laplacian Motion Fitting on the same pairs as a reference line.
+paper), plus ``λ_distill · L_distill`` against a frozen teacher weight when ``distill_from`` is
+set (a smaller network learning a trained one's scores). Validation scores precision, recall
+and F1, the pose AUC of the weighted 8-point estimate (no RANSAC) and LMF as a reference line.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
 from lmc_kornia.model.side import side_tensor
-from lmc_kornia.training.losses import balanced_bce, geometric_loss
+from lmc_kornia.training.losses import balanced_bce, distillation_loss, geometric_loss
 from lmc_kornia.twoview.epipolar import pose_from_weights
 from lmc_kornia.twoview.metrics import PairF1, PoseAUC
 
@@ -43,12 +43,10 @@ def step_decay(step: int, start: int, every: int, factor: float, base_lr: float,
 def _fused_if_supported(factory: Any, params: list[Tensor]) -> torch.optim.Optimizer:
     """``factory(params)``, with ``fused=True`` for Adam/AdamW where torch has the fused kernel.
 
-    Torch's default CPU Adam loops over the 310 parameter tensors of LMCNet in Python: 11 ms a
-    step on 2 cores against 2 ms fused (the same update up to rounding), 3-4 % of a default
-    training step. Tried when the factory is a ``functools.partial`` of ``torch.optim.Adam`` or
-    ``AdamW`` that names neither ``fused`` nor ``foreach`` (Hydra's ``_partial_: true`` configs);
-    where torch refuses (a device or dtype without the kernel, e.g. the CPU before torch 2.4),
-    the factory as given.
+    Torch's default CPU Adam loops over the 310 parameter tensors of LMCNet in Python
+    (docs/speed.md, "Kernels"); the fused one makes the same update up to rounding. Tried for a
+    ``functools.partial`` of ``Adam``/``AdamW`` naming neither ``fused`` nor ``foreach`` (Hydra's
+    ``_partial_: true``); where torch refuses, the factory as given.
     """
     func = getattr(factory, "func", None)
     keywords = getattr(factory, "keywords", {}) or {}
@@ -73,6 +71,8 @@ class LMCLightningModule(L.LightningModule):
         lr, decay_start, decay_every, decay_factor, min_lr: the base learning rate and the
             reference's step schedule (×factor every ``decay_every`` steps from ``decay_start``).
         lmf: options of the LMF reference line (``k_e``, ``eta``, ``threshold``), or None.
+        distill_from: a teacher weight (name or path) whose logits the student learns too, or None;
+            it must read the same side information. distill_weight: its loss's weight.
     """
 
     def __init__(
@@ -90,6 +90,8 @@ class LMCLightningModule(L.LightningModule):
         min_lr: float = 1e-5,
         lmf: dict[str, Any] | None = None,
         optimizer: Any = None,
+        distill_from: str | None = None,
+        distill_weight: float = 1.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer"])
@@ -105,6 +107,34 @@ class LMCLightningModule(L.LightningModule):
         self.lmf_pose: Any = torch.nn.ModuleDict({f"{s}_": PoseAUC() for s in ("val", "test")})
         self.lmf_conf = dict(lmf) if lmf else None
         self._lmf_cache: dict[tuple, Tensor] = {}
+        # the teacher is not a submodule: neither trained, nor in the checkpoints, nor moved by
+        # Lightning (it follows the batch's device in _teacher_logits)
+        self._teacher: list[LMCNet] = [] if not distill_from else [self._load_teacher(distill_from)]
+
+    def _load_teacher(self, source: str) -> LMCNet:
+        from lmc_kornia.refiner import LMCRefiner
+
+        teacher = LMCRefiner.from_pretrained(source).net.eval().requires_grad_(False)
+        if list(teacher.conf["side_info"]) != list(self.net.conf["side_info"]):
+            raise ValueError(
+                f"distill_from={source} reads side information {teacher.conf['side_info']}, the model "
+                f"{self.net.conf['side_info']}: distil from a weight with the same model.side_info"
+            )
+        return teacher
+
+    def _teacher_logits(self, batch: dict[str, Tensor]) -> Tensor:
+        teacher = self._teacher[0].to(batch["xs"].device)
+        same_eig = teacher.conf["k_e"] == self.net.conf["k_e"] and teacher.conf["knn"] == self.net.conf["knn"]
+        with torch.no_grad(), full_precision(batch["xs"].device):
+            return teacher(
+                batch["xs"],
+                image_feats=batch.get("image_feats") if teacher.conf["image_feats_dim"] else None,
+                geom_feats=batch.get("geom_feats") if teacher.conf["geom_feats_dim"] else None,
+                eigvals=batch.get("eigvals") if same_eig else None,
+                eigvecs=batch.get("eigvecs") if same_eig else None,
+                mask=batch["mask"],
+                side=side_tensor(teacher.conf["side_info"], batch, batch["xs"], batch["mask"]),
+            )
 
     @property
     def _hp(self) -> Any:
@@ -150,6 +180,10 @@ class LMCLightningModule(L.LightningModule):
             if stage == "train":
                 loss = loss + self._hp.geom_loss_weight * loss_geom
         bs = int(mask.shape[0])
+        if self._teacher and stage == "train":
+            loss_distill = distillation_loss(logits, self._teacher_logits(batch), mask)
+            loss = loss + self._hp.distill_weight * loss_distill
+            self.log(f"{stage}/loss_distill", loss_distill, batch_size=bs)
         self.log(f"{stage}/loss", loss, batch_size=bs, prog_bar=stage == "train", sync_dist=stage != "train")
         self.log(f"{stage}/loss_cls", loss_cls, batch_size=bs, sync_dist=stage != "train")
         self.log(f"{stage}/loss_geom", loss_geom, batch_size=bs, sync_dist=stage != "train")
