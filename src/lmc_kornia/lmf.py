@@ -6,12 +6,9 @@ correspondences, so the smooth field ``s = R(η) m`` (Proposition 1, ``R(η) = U
 (1 + ηλ)) Uᵀ`` with the ``k_e`` smallest Laplacian eigenpairs) stays close to their motion,
 while an outlier's motion is far from it: its residual ``‖s − m‖`` is large.
 
-Speed: the pruner's decision ``‖s − m‖ < ε`` (ε = 0.025) needs the residuals to far less than
-ε, not the eigenpairs to the network's 1e-6, so by default the k_e = 128 eigenpairs are solved
-in float32 to a relative residual of ``solver_tol`` = 1e-4 with a degree-12 filter: 30 ms at
-N = 2000 on 2 CPU cores (median of 40 real pairs), with the same decisions as LMF on dense
-float64 eigenpairs on all 80,007 of their matches (largest score difference 1.1e-5;
-docs/speed.md). ``precise=True`` solves as the network does (float64 operator, 1e-6).
+The decision ``‖s − m‖ < ε`` needs the residuals to far less than ε, not the eigenpairs to the
+network's 1e-6, so the k_e = 128 eigenpairs are solved in float32 to ``solver_tol`` = 1e-4 (the
+same decisions as dense float64 ones: docs/speed.md); ``precise=True`` solves as the network does.
 """
 
 from __future__ import annotations

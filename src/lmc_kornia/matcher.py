@@ -1,20 +1,9 @@
 """LMCMatcher: descriptor matching followed by LMCNet, in kornia's matcher slot.
 
-kornia users put a matcher that sees descriptors and local affine frames (LAFs) between their
-feature extractor and their robust estimator: ``GeometryAwareDescriptorMatcher`` (AdaLAM, FGINN)
-or ``LightGlueMatcher``, called ``matcher(desc1, desc2, lafs1, lafs2, hw1=..., hw2=...)`` and
-returning ``(scores (M, 1), idxs (M, 2))``. :class:`LMCMatcher` has that call: kornia's
-``DescriptorMatcher`` (``"nn"`` by default, the putatives LMCNet is trained on; ``"snn"``,
-``"mnn"``, ``"smnn"``) makes the putatives, an :class:`~lmc_kornia.LMCRefiner` scores them, and
-the matches it keeps are returned with their inlier probabilities as scores (higher is better).
-
-Coordinates: the keypoints are the LAF centres in pixels. A relative-pose weight (``K^{-1}``
-normalisation) uses ``K1``/``K2`` when given, else a plausible pinhole K from the image size
-(focal ``pseudo_focal`` x the long side, centred principal point); a dynamic-scene weight uses
-the image sizes. For an LMCNet-F weight the 134 + 2 descriptor features are built from the
-descriptors and the LAFs' scales and orientations (responses: ``responses1``/``responses2`` when
-given, else the reference statistics' mean). A weight trained with side information
-(``pose-v3``) gets each match's Lowe ratio and mutual flag, computed here from the descriptors.
+Called as kornia's ``GeometryAwareDescriptorMatcher``, ``matcher(desc1, desc2, lafs1, lafs2,
+hw1=..., hw2=...) -> (scores (M, 1), idxs (M, 2))``: kornia's ``DescriptorMatcher`` makes the
+putatives, an :class:`~lmc_kornia.LMCRefiner` scores them (with K, or a pseudo-focal K from the
+image size; the side information and LMCNet-F features computed from the descriptors and LAFs).
 """
 
 from __future__ import annotations

@@ -1,18 +1,8 @@
 """Process settings: glibc's malloc trimming (:func:`tune_malloc`), torch threads, the commands' device.
 
-PyTorch has no caching allocator on the CPU: every tensor is a ``malloc`` and every freed one a
-``free``. glibc hands the free memory at the top of its heap back to the system as soon as more
-than ``M_TRIM_THRESHOLD`` of it is free, a threshold it sets itself to twice the largest
-buffer freed so far: a few MB in an LMCNet process, where one forward pass at N = 2000 frees
-dozens of 1-2 MB tensors. The next forward pays for that memory again in page faults (the
-kernel maps and zeroes every 4 kB page on first touch). Measured on this project's 2-core VM:
-one eval ``IN → BN → ReLU → Conv`` unit at ``(1, 128, 2000)`` took 1040 µs with 468 page faults
-per call, 437 µs with none after :func:`tune_malloc`; the whole pipeline gains 5-8 % (end to
-end) and LMF 13 % in the VM's fast phases, more in its slow ones, where a page fault costs more.
-
-Written here since torch exposes no setting of its CPU allocator; the usual alternatives are
-jemalloc or tcmalloc preloaded with ``LD_PRELOAD``, or ``GLIBC_TUNABLES`` set before Python
-starts (the equivalent of this, for a whole shell session).
+Torch has no caching allocator on the CPU, and glibc's trimming gives freed activations back to
+the system after every forward, to be page-faulted in again; torch exposes no allocator setting,
+so :func:`tune_malloc` raises glibc's threshold (the gain is measured in docs/speed.md).
 """
 
 from __future__ import annotations
@@ -104,8 +94,7 @@ def match_threads_to_cpus() -> int:
 
     torch sizes its OpenMP pool by the machine's cores, not by the CPUs a container or a job
     scheduler grants: more threads than CPUs make every parallel region wait for descheduled
-    threads (a 2000-match forward pass measured 0.6-3.7 s with 2 threads on an oversubscribed
-    2-core VM, 0.20 s with 1). Only lowered, and left alone where ``OMP_NUM_THREADS`` is set
+    threads (docs/speed.md, "Kernels"). Only lowered, and left alone where ``OMP_NUM_THREADS`` is set
     (the user's choice). The commands call it at start. Returns the thread count in use.
     """
     import torch

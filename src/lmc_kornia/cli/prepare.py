@@ -1,31 +1,15 @@
 r"""``python -m lmc_kornia.prepare`` (or ``lmc-prepare``): a data source → the HDF5 training cache.
 
-Images → local features (OpenCV SIFT 2000 as the reference, ``features.detector=...``) → plain
-nearest-neighbour putatives → labels → one group per pair in ``output``
-(:mod:`lmc_kornia.data.pipeline.cache`). ``source=<name>`` picks the data source
-(``conf/source/<name>.yaml``, the classes of :mod:`lmc_kornia.data.datasets.sources`):
-
-- ``detrac`` (UA-DETRAC boxes), ``davis`` (DAVIS masks): dynamic scenes;
-- ``pairs`` (a SuperGlue-style pairs file), ``oanet_raw`` (the raw OANet releases),
-  ``scenes`` (posed scene folders, e.g. ``train_scenes``), ``colmap`` (a COLMAP model):
-  relative pose, epipolar labels;
-- ``warps``: real photographs warped by known motions.
-
-The run is resumable (the same command computes only what is missing; settings that differ from
-the cache's are refused) and survives Ctrl-C, SIGTERM (exit status 143) and SIGKILL between
-pairs (see :mod:`lmc_kornia.data.pipeline.build`). ``shard=i/n`` prepares one part of the jobs into its
-own cache, ``merge=[...]`` joins such caches.
+Images → local features → nearest-neighbour putatives → labels → one group per pair in
+``output`` (:mod:`lmc_kornia.data.pipeline.cache`); ``source=<name>`` is ``conf/source/<name>.yaml``.
+Resumable, safe against Ctrl-C/SIGTERM/SIGKILL between pairs, sharded with ``shard=i/n`` and
+``merge=[...]`` (data/README.md).
 
 Examples::
 
     python -m lmc_kornia.prepare source=scenes root=../shared/data/train_scenes output=scenes.h5 workers=2
-    python -m lmc_kornia.prepare source=colmap sparse=megadepth/0015/sparse \
-        images=megadepth/0015/images output=md.h5
-    python -m lmc_kornia.prepare source=detrac root=/data/DETRAC/Insight-MVT_Annotation_Train \
-        annotations=/data/DETRAC/DETRAC-Train-Annotations-XML output=/data/detrac_train.h5
     python -m lmc_kornia.prepare source=pairs pairs_file=pairs_with_gt.txt image_dir=. output=pairs.h5
-    python -m lmc_kornia.prepare source=scenes root=... output=part0.h5 shard=0/4   # ... 3/4, then:
-    python -m lmc_kornia.prepare 'merge=[part0.h5,part1.h5,part2.h5,part3.h5]' output=all.h5
+    python -m lmc_kornia.prepare 'merge=[part0.h5,part1.h5]' output=all.h5
 """
 
 from __future__ import annotations

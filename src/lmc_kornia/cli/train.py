@@ -1,22 +1,14 @@
 """``python -m lmc_kornia.train`` (or ``lmc-train``): train LMCNet with Hydra and Lightning.
 
-The configs ship inside the package (``lmc_kornia/conf``), so an installed package finds
-them without a source checkout. The bare command runs the quick CPU profile on synthetic
-data and leaves in its run directory (``hydra.run.dir=...`` to choose it):
-
-- ``checkpoints/last.ckpt`` (resume with ``ckpt_path=...``) and the best checkpoint;
-- ``lmc_refiner.pt``: the plain checkpoint :meth:`lmc_kornia.LMCRefiner.from_pretrained` loads
-  (with ``tune_threshold=true`` its inlier threshold is the one with the best validation F1);
-- ``summary.json``: metrics of the model (best checkpoint by validation F1) and of LMF side
-  by side, on the validation pairs and on held-out test pairs (``"test"``);
-- ``csv/`` and ``tensorboard/`` logs.
+The configs ship in the package (``lmc_kornia/conf``). A run directory gets
+``checkpoints/last.ckpt`` (resume: ``ckpt_path=``), the best checkpoint, ``lmc_refiner.pt``
+(:meth:`lmc_kornia.LMCRefiner.from_pretrained`), ``summary.json`` and logs (docs/training.md).
 
 Examples::
 
     python -m lmc_kornia.train
     python -m lmc_kornia.train +experiment=ablation_ke16
     python -m lmc_kornia.train -m +experiment=ablation_ke16,ablation_ke32,ablation_ke64
-    python -m lmc_kornia.train trainer=paper data.batch_size=32
 """
 
 from __future__ import annotations

@@ -129,7 +129,7 @@ def _kdtree_query(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 
     Returns distances (float64) and indices (int64), :math:`(n, k)`, nearest first. With the
     optional ``pykdtree`` (``pip install lmc_kornia[fast]``) the query runs on OpenMP threads,
-    ~3x faster than scipy's ``cKDTree`` at N = 2000 on 2 cores, with the same neighbours.
+    faster than scipy's ``cKDTree`` (docs/speed.md, "Kernels"), with the same neighbours.
     """
     if KNN_BACKEND == "pykdtree":
         d, j = _pykdtree()(pts).query(pts, k=k)

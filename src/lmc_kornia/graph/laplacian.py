@@ -45,8 +45,8 @@ def _sorted_unique(keys: Tensor) -> tuple[Tensor, Tensor]:
     """``torch.unique(keys, sorted=True, return_inverse=True)`` of non-negative int64 keys.
 
     On the CPU by one numpy sort of the keys packed with their positions (``key << b | i``):
-    numpy's SIMD sort of int64 is ~4x faster than ``torch.sort`` on 2 cores (0.24 against
-    0.94 ms for the 38,000 keys of a 2000-match graph), and the unique keys and the inverse
+    numpy's SIMD sort of int64 is faster than ``torch.sort`` (docs/speed.md, "Kernels"), and the
+    unique keys and the inverse
     follow in linear passes. ``torch.unique`` elsewhere, and where the packed keys would not fit
     in 63 bits.
     """

@@ -1,17 +1,9 @@
 """LMCNet-F input features from SIFT keypoints and descriptors, in the reference's layout.
 
-For a correspondence of keypoint a (image 0) and b (image 1):
-
-- ``image_feats`` (134) = the six scalars ``[resp_a, resp_b, ‖d_a‖, ‖d_b‖, size_a, size_b]``,
-  each standardised with the reference's statistics and clipped to [−5, 5], then
-  ``d_b/‖d_b‖ − d_a/‖d_a‖`` (128 values) of the raw SIFT descriptors;
-- ``geom_feats`` (2) = ``[angle_a − angle_b`` in radians wrapped to (−π, π],
-  ``clip(standardised log((size_b + 1e-3) / (size_a + 1e-3)), −5, 5)]``.
-
-The statistics were measured by the authors on raw OpenCV SIFT (descriptor norms near 512).
-kornia's SIFT descriptors are L2-normalised (or RootSIFT), so their norms do not follow those
-statistics: :func:`kornia_sift_attributes` rescales them to OpenCV's norm, which is an
-approximation; models for kornia features are best trained on kornia features.
+``image_feats`` (134): six standardised scalars (responses, descriptor norms, sizes) and
+``d_b/‖d_b‖ − d_a/‖d_a‖``; ``geom_feats`` (2): the orientation difference and the standardised log
+scale ratio. The statistics are the authors' for raw OpenCV SIFT; :func:`kornia_sift_attributes`
+rescales kornia's L2-normalised descriptors to them (an approximation).
 """
 
 from __future__ import annotations

@@ -1,19 +1,10 @@
 """LMCNet: the inlier classifier of Liu et al. (CVPR 2021), Fig. 3, in pure PyTorch.
 
-Input: correspondences ``xs`` :math:`(B, N, 4)` in normalised coordinates, optionally
-LMCNet-F descriptor features. Output: one inlier logit per correspondence
-:math:`(B, N)`. The network is:
-
-- geometry embedding of ``[xs, R(η₀)m − m, geom_feats]`` (the 4 coordinates, the
-  2-channel Laplacian Motion Fitting residual of Algorithm 1 with η₀ = 10 and optional
-  geometric features), a 1x1 conv then a ContextNorm block;
-- LMCNet-F only: the same for ``image_feats``, added to it;
-- ``num_blocks`` (4) :class:`~lmc_kornia.model.layers.LMCBlock`;
-- predictor ``BN → ReLU → Conv(d → 1)``.
-
-It reproduces the authors' implementation number for number (their checkpoints load
-with :meth:`LMCNet.from_official_checkpoint`), and adds what their code lacks: CPU,
-eigenpairs on the fly, padded batches with masks, the exact-solve variant.
+``xs`` :math:`(B, N, 4)` (and LMCNet-F features, side information) → one logit per match
+:math:`(B, N)`: the geometry embedding of the coordinates and the LMF residual of Algorithm 1,
+``num_blocks`` :class:`~lmc_kornia.model.layers.LMCBlock`, a ``BN → ReLU → Conv`` predictor.
+Equal to the authors' implementation number for number (:meth:`LMCNet.from_official_checkpoint`),
+plus CPU, padded batches with masks, on-the-fly eigenpairs and the exact-solve variant.
 """
 
 from __future__ import annotations

@@ -21,8 +21,7 @@ class _MaskedInstanceNorm(torch.autograd.Function):
     """Instance norm over the real rows of each item, forward and backward in a few fused passes.
 
     Written here since torch's instance norm has no mask: composed of elementwise ops with
-    autograd, the masked norms made a padded training step twice as slow as an unpadded one
-    (measured: 2.4 ms against 1.1 ms forward + backward at (8, 128, 550)).
+    autograd, the masked norms made a padded training step twice as slow (docs/speed.md, "Kernels").
     ``y = w (x − μ) r`` with ``μ``, ``r = (var + eps)^{-1/2}`` over the rows where ``w = 1``;
     ``dx = r w (g − mean_w(g) − y mean_w(g y))``.
     """
@@ -124,8 +123,7 @@ class _BatchNormTrain(torch.autograd.Function):
 
     The numbers of ``F.batch_norm(x, None, None, weight, bias, training=True)`` up to rounding,
     with fewer passes over memory on the CPU: torch's training forward takes its statistics in
-    a Welford pass that is slow there (~360 µs at ``(8, 128, 400)`` on 2 cores, ~570 µs within
-    a training step, against ~13 µs for a sum and ~25 µs for a row norm of the same tensor). Here
+    a Welford pass that is slow there (docs/speed.md, "Kernels"). Here
     the mean and the biased variance come from the raw moments (a sum and a norm over the
     contiguous last axis; the centred two-pass variance where ``mean² > 100 var``, whose raw form
     would lose digits), the output from one eval-mode ``batch_norm`` pass with them, and the
@@ -311,9 +309,8 @@ def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) ->
     mean, then the norm of ``x − mean``: the two-pass variance, no cancellation) and the map is
     one eval-mode ``batch_norm`` pass with them as its "running" statistics. Torch's own
     instance norm runs a training-mode batch norm on a ``(1, B C, N)`` view, whose Welford
-    statistics are slow on CPU: 240 µs against 70 µs at ``(1, 128, 2000)`` in isolation, and
-    the eval forward of LMCNet (about 50 instance norms) 5-7 % faster. With gradients required,
-    and off the CPU (not measured there: cuDNN's fused norm may well be faster), it is
+    statistics are slow on CPU (docs/speed.md, "Kernels"). With gradients required, and off the
+    CPU (cuDNN's fused norm may well be faster), it is
     ``F.instance_norm`` (batch norm has no gradient for its running statistics).
 
     Args:

@@ -1,23 +1,10 @@
 """Side information: what the matcher knows about each match, as extra network inputs.
 
-Coordinates alone cannot tell a distinctive match from a look-alike; the descriptor's own
-evidence can (OANet's "side information"). A weight built with ``side_info`` reads, per match:
-
-- ``ratio``: Lowe's ratio ``d1 / d2`` of the best two descriptor distances, in [0, 1];
-- ``mutual``: 1 where the match is a mutual nearest neighbour, else 0;
-- ``match_scores``: a learned matcher's confidence in [0, 1] (LightGlue's ``scores``, LoFTR's
-  ``confidence``).
-
-Each channel is two more inputs of the geometry embedding (Fig. 3's first 1x1 convolution):
-its value where given (0 where not) and a "present" flag (1 where given, 0 where not). The
-flag is needed: ContextNorm blocks are residual (``x + Unit(Unit(x))``), so a flag, constant
-within an item, shifts every feature by a learned offset, which tells the network which kinds
-of evidence it has, and an absent ratio (0) does not read as a perfectly distinctive match
-(ratio 0). A channel not given (value and flag 0) contributes exactly nothing: the weight
-widened from a coordinates-only one with zero columns (``init_from``) starts as that weight.
-One network can thus serve descriptor matching (``ratio``, ``mutual``) and learned matchers
-(``match_scores``); :data:`SOURCES` says which sets of channels an input must give, and an input
-that gives none of its weight's sets is refused, naming what is missing.
+Channels: ``ratio`` (Lowe's ``d1 / d2``), ``mutual`` (mutual nearest neighbour, 0/1) and
+``match_scores`` (a learned matcher's confidence), each a value and a "present" flag in the
+geometry embedding, so that one weight serves descriptor and learned matchers and a channel not
+given adds exactly nothing (the decision and its numbers: docs/usage.md). :data:`SOURCES` names
+the channel sets an input may give; one that gives none of its weight's sets is refused.
 """
 
 from __future__ import annotations

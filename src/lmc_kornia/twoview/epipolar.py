@@ -1,18 +1,10 @@
 """Two-view epipolar geometry in torch, the one home of what training and evaluation share.
 
-- :func:`weighted_eight_point`: the essential matrix of weighted correspondences, batched and
-  differentiable (the geometric loss, the fast pose of the validation);
-- :func:`symmetric_epipolar_distance`: the squared symmetric epipolar distance;
-- :func:`pose_error_deg` (and its rotation and translation parts) and :func:`pose_from_weights`.
-
-The weighted 8-point solve is written here rather than taken from
-``kornia.geometry.epipolar.find_fundamental``: kornia enforces rank 2 through an SVD whose
-backward pass is undefined (NaN) at repeated singular values, and the loss needs an estimate
-that degrades gracefully. It takes the eigenvector of the smallest eigenvalue of the weighted
-normal equations ``Xᵀ W X`` (as OANet and the reference do), Hartley-normalised with kornia's
-weighted :func:`kornia.geometry.epipolar.normalize_points`, in float64, and detects degenerate
-systems (fewer than 8 effective weights, or a null space of dimension > 1) before ``eigh`` so
-their gradient is zero instead of NaN.
+:func:`weighted_eight_point`, :func:`symmetric_epipolar_distance`, :func:`pose_error_deg` and
+:func:`pose_from_weights`. The 8-point solve is written here, not taken from kornia's
+``find_fundamental``, whose rank-2 SVD has a NaN backward at repeated singular values: this one
+takes the smallest eigenvector of ``Xᵀ W X`` (as OANet), Hartley-normalised with kornia, and gives
+degenerate systems a zero gradient.
 """
 
 from __future__ import annotations

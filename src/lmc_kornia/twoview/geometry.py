@@ -98,8 +98,8 @@ def correct_matches(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray
     The algorithm of ``cv2.correctMatches`` (Hartley & Zisserman, Algorithm 12.1: each pair is
     moved to the closest pair, in the sum of squared image distances, that satisfies the
     epipolar constraint), for all pairs at once. Written here because OpenCV solves point by
-    point, ~45 µs each: the 400 virtual matches of a training pair's geometric loss took 17 ms,
-    nine tenths of the time to make a synthetic pair. The roots of the degree-6 polynomial
+    point, most of the time to make a synthetic pair (docs/speed.md, "Kernels"). The roots of the
+    degree-6 polynomial
     (H&Z Eq. 12.7) are the eigenvalues of its companion matrices, in one batched call.
 
     Args:

@@ -1,22 +1,10 @@
 """COLMAP sparse models as training pairs: ``python -m lmc_kornia.prepare source=colmap``.
 
-A COLMAP model (``cameras``, ``images``, ``points3D``, as ``.bin`` or ``.txt``; see COLMAP's
-"Output Format" documentation) gives every registered image its intrinsics, its world-to-camera
-pose ``[R(q) | t]`` (OpenCV axes) and the 3-D points it sees. That is how MegaDepth, a user's own
-reconstructions or any SfM output become training data: the model is read into a
-:class:`~lmc_kornia.data.datasets.scenes.Scene` and its pairs are made, labelled and selected as those of
-:mod:`lmc_kornia.data.datasets.scenes`, with one more rule first, the way MegaDepth-trained matchers pick
-pairs: **covisibility**, the share of 3-D points two images see in common (over the smaller
-image's count) within ``selection.overlap`` (default 0.1-1).
-
-Cameras with radial or tangential distortion (``SIMPLE_RADIAL``, ``RADIAL``, ``OPENCV``,
-``FULL_OPENCV``) are used with the images as they are: keypoints are undistorted onto the
-pinhole part before labelling. Fisheye and FOV models are refused (undistort the images with
-``colmap image_undistorter`` first, which also writes ``PINHOLE`` cameras).
-
-The reader is written here (the formats are small and fixed) so that the core install needs no
-compiled package; with the optional ``colmap`` extra, :func:`read_model` uses ``pycolmap``
-instead. :func:`write_model` writes both formats (tests build models with it).
+The model (``.bin`` or ``.txt``) becomes a :class:`~lmc_kornia.data.datasets.scenes.Scene`, whose
+pairs are selected by covisibility first (``selection.overlap``) and then as in
+:mod:`lmc_kornia.data.datasets.scenes`. Distorted pinhole cameras are undistorted at the keypoints;
+fisheye models are refused. The reader is written here so that the core install needs no compiled
+package (``pycolmap`` is used when installed); :func:`write_model` writes both formats.
 """
 
 from __future__ import annotations

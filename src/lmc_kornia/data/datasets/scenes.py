@@ -1,30 +1,9 @@
 """Real posed multi-view scenes as training pairs: ``python -m lmc_kornia.prepare source=scenes``.
 
 A scene is a folder with ``images/`` and ``cameras.json`` = ``{image: {"K": 3x3, "T_cw": 4x4}}``
-(``T_cw`` world-to-camera, OpenCV axes: ``x ~ K (T_cw X)[:3]``; pinhole, undistorted images), the
-layout of ``train_scenes``. Every candidate pair of a scene is matched the way a user's images
-are (OpenCV SIFT 2000 + plain nearest neighbour, :func:`lmc_kornia.twoview.matching.detect_and_match`),
-every putative is labelled by the ground-truth epipolar geometry, and the pair is kept when it
-is informative. Pair selection, all configurable (:class:`PairSelection`), in the spirit of
-OANet's YFCC/SUN3D pairs (a minimum of ground-truth-consistent matches) and SuperGlue's
-ScanNet pairs (bounded viewpoint change):
-
-1. **rotation**: the relative rotation angle lies in ``rotation_deg`` (default 0-60°);
-2. **candidates**: at most ``max_candidates`` such pairs per scene, a seeded random sample;
-3. **view overlap**, measured on the putatives after matching: at least ``min_inliers``
-   labelled inliers and an inlier share of at least ``min_inlier_ratio`` (pairs that barely
-   overlap give no consistent matches);
-4. **parallax**: the median triangulation angle of the labelled inliers (the angle between
-   their two viewing rays) is at least ``min_tri_angle_deg``: near-pure rotations and tiny
-   baselines leave the epipolar geometry, hence the labels, ill-conditioned.
-
-A relative pose is ``T_01 = T_cw1 T_cw0^{-1}``, ``X_1 = R X_0 + t``. Labels: +1 when the mean
-point-to-epipolar-line distance under ``F = K1^{-T} [t]ₓ R K0^{-1}`` is below
-``label_threshold_px``, else −1 (the evaluation's rule). Rejected pairs are recorded in the
-cache too (``/rejected``), so a resumed run does not match them again.
-
-:mod:`lmc_kornia.data.datasets.colmap` builds the same :class:`Scene` from a COLMAP sparse model and
-selects candidates by covisibility.
+(world-to-camera, OpenCV axes). Candidate pairs are matched as a user's images are (SIFT + nearest
+neighbour), labelled by the ground-truth epipolar geometry (+1 below ``label_threshold_px``) and
+kept by :class:`PairSelection` (rotation range, inlier count and share, parallax; data/README.md).
 """
 
 from __future__ import annotations

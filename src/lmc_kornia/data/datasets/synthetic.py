@@ -1,23 +1,10 @@
 """Synthetic two-view putative matches with exact ground truth: the embedded default data.
 
-A pair is made by :func:`sample_pair` from a seed, so the validation set is fixed and the
-training stream endless and reproducible (the datasets and the DataModule:
-:mod:`~lmc_kornia.data.datasets.synthetic_module`):
-
-- **static** (relative pose, the YFCC/SUN3D setting): a random 3-D scene of several planar
-  depth layers (tilted, occluding each other: depth discontinuities) plus clutter, two
-  pinhole cameras with random intrinsics and a random relative pose. Keypoints are drawn
-  like SIFT detections (blobs of texture plus a uniform part), projected, perturbed by
-  pixel noise. Outliers, at a ratio drawn in ``outlier_ratio`` (default 70-95 %, the
-  statistics of raw nearest-neighbour SIFT putatives), are random pairs and *structured*
-  outliers: a patch matched to the wrong copy of a repeated pattern, which moves coherently
-  with a constant offset. Coordinates are normalised by ``K^{-1}``; R, t, K and the
-  virtual correspondences of the geometric loss come with each pair.
-- **dynamic** (the DETRAC setting): a static camera, several independently moving rigid
-  objects (boxes with their own translation and scale) over a static background;
-  labels ``+1`` on-object matches, ``−1`` matches joining two objects or an object and the
-  background, ``0`` background-to-background (ignored, as in the paper). Coordinates are
-  normalised by the image size.
+:func:`sample_pair` makes a pair from a seed (a fixed validation set, an endless reproducible
+training stream; the DataModule is in :mod:`~lmc_kornia.data.datasets.synthetic_module`):
+``static`` (planar depth layers, two random cameras, random and repeated-pattern outliers, ``K^{-1}``
+coordinates with R, t and virtual matches) or ``dynamic`` (moving boxes before a static camera,
+DETRAC's labels, image-size coordinates).
 """
 
 from __future__ import annotations
@@ -50,7 +37,7 @@ class SyntheticConfig:
     object_motion_px: tuple[float, float] = (8.0, 60.0)
     virtual_grid: int = 20
     #: make the virtual correspondences (static mode): the geometric loss's only input from the
-    #: pair, and three quarters of the time to make one (2.8 of ~3.8 ms at 200-600 matches)
+    #: pair, and most of the time to make one
     virtual: bool = True
     features: bool = False
 

@@ -64,7 +64,7 @@ class SyntheticDataModule(ResumableStream, L.LightningDataModule):
             test pairs always do, when ``virtual`` is on). ``python -m lmc_kornia.train`` turns
             it off when the geometric loss cannot start within ``trainer.max_steps`` (as in the
             quick profile: 400 steps, the loss from step 20,000): the batches are otherwise the
-            same, and made 3.6x faster.
+            same, and made several times faster.
         **generator: fields of :class:`SyntheticConfig` (``mode``, ``n_range``, ...).
     """
 

@@ -1,28 +1,10 @@
 """Real putative matches with exact labels from known warps of real photographs.
 
-The paper's training sets (YFCC100M, SUN3D, DETRAC) are tens of GB; what transfers to real
-images without them is real detections and real descriptor statistics. A pair is made from
-one photograph by a known warp, then matched exactly as a user's images would be (OpenCV
-SIFT 2000 + plain nearest neighbour, :func:`lmc_kornia.twoview.matching.detect_and_match`), and every putative
-match is labelled from the warp:
-
-- **static** (:func:`static_warp_pair`): a random homography (corner perturbation, rotation,
-  scale, perspective) and a photometric change (gamma, contrast, brightness, blur, noise) on
-  each image. Label +1 when the match's image-1 point is within ``threshold_px`` of the warped
-  image-0 point, else −1. Coordinates are normalised by a plausible intrinsic matrix stored
-  with the pair (``K0 = K1``, focal 0.7-1.3 x the long side), as the relative-pose setting;
-  there is no single relative pose (a plane), so these pairs train the classification loss
-  only.
-- **dynamic** (:func:`dynamic_warp_pair`): a nearly static background (small homography, a
-  static camera as DETRAC) and 1-4 independently moving objects: rectangular patches cut
-  from *another* photograph, pasted in image 0 and, moved by their own translation, scale and
-  rotation, in image 1. Labels as the paper's DETRAC rule, made exact by the known motions:
-  +1 for a match that joins the same object and agrees with its motion, −1 for one that
-  joins two objects, an object and the background, or the same object at a wrong place,
-  0 for background-to-background (ignored). Coordinates are normalised by the image size.
-
-Nothing of this exists in a library: kornia's augmentations warp images but do not label
-detector-and-matcher output, which is what the network sees.
+One photograph, a known warp, then SIFT + nearest-neighbour matching as on a user's images, and
+each putative labelled from the warp: :func:`static_warp_pair` (a homography and a photometric
+change; classification loss only) and :func:`dynamic_warp_pair` (moving patches from another
+photograph over a near-static background; DETRAC's label rule, made exact). No library labels
+detector-and-matcher output this way, hence this module.
 """
 
 from __future__ import annotations

@@ -1,21 +1,9 @@
 """Running a data source into a prepared cache: the library behind ``python -m lmc_kornia.prepare``.
 
-:func:`build_cache` asks a source (:mod:`lmc_kornia.data.datasets.sources`) for its jobs, computes those
-not yet in the cache (in ``workers`` processes; the main process writes, in order) and records
-every pair or rejection (:mod:`lmc_kornia.data.pipeline.cache`). It is resumable: the same call after an
-interruption computes only what is missing. A cache remembers its settings (the source's, the
-features', the eigenpairs') and refuses to be continued with others.
-
-Signals while it writes: Ctrl-C (SIGINT) raises ``KeyboardInterrupt`` and SIGTERM raises
-:class:`~lmc_kornia.data.pipeline.jobs.Terminated` in the main thread, so the HDF5 file is always closed
-consistently; a pair being written stays a partial group, dropped on the next open. SIGKILL
-between pairs loses nothing either; a SIGKILL during a write (milliseconds) can leave the file
-unreadable.
-
-Scale-out: ``shard=(i, n)`` computes every n-th job from the i-th (the same partition in every
-run, so a SLURM array or n machines each write their own cache), and
-:func:`~lmc_kornia.data.pipeline.cache.merge_caches` joins the shards into one cache equal to the
-unsharded one.
+:func:`build_cache` computes a source's jobs not yet in the cache (``workers`` processes, the
+main one writes in order), refuses a cache made with other settings, turns SIGTERM into
+:class:`~lmc_kornia.data.pipeline.jobs.Terminated` so the file is closed consistently, and
+``shard=(i, n)`` computes one part (joined by :func:`~lmc_kornia.data.pipeline.cache.merge_caches`).
 """
 
 from __future__ import annotations

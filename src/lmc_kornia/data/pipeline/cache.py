@@ -1,24 +1,9 @@
-"""The HDF5 cache protocol of prepared pairs (written by ``python -m lmc_kornia.prepare``).
+"""The HDF5 cache of prepared pairs (written by ``python -m lmc_kornia.prepare``).
 
-Layout (``SCHEMA_VERSION`` in the root attribute ``schema_version``):
-
-- root attributes: ``source`` (which :mod:`~lmc_kornia.data.datasets.sources` source wrote it),
-  ``normalization`` (``"intrinsics"``: coordinates ``K^{-1}``; ``"image"``: by the image size)
-  and ``settings`` (JSON: the source's, the features' and the eigenpairs' settings; a run that
-  would append with other settings is refused);
-- ``/pairs/<name>``, one group per pair: ``pixels`` (n, 4) float32 ``(x0, y0, x1, y1)``,
-  ``labels`` (n,) in {+1, −1, 0}, ``image_feats`` (n, 134) and ``geom_feats`` (n, 2) (LMCNet-F,
-  :mod:`lmc_kornia.model.features`), ``hw0``/``hw1`` (2,) image sizes ``(H, W)``, ``ratio``/``mutual`` (n,)
-  descriptor cues, and per source ``K0``/``K1`` (3, 3), ``R`` (3, 3), ``t`` (3,), optionally
-  ``eigvals`` (k_e,) / ``eigvecs`` (n, k_e); string attributes name the images;
-- ``/rejected/<name>``: pairs a source decided not to keep (attribute ``reason``), so that a
-  resumed run does not compute them again.
-
-Crash safety: a pair is written under a temporary name, renamed when complete and flushed, so a
-run interrupted (Ctrl-C), terminated (SIGTERM, turned into an exception by ``prepare``) or
-killed between pairs loses nothing and leaves no half-written pair (leftovers are dropped on
-the next open). A SIGKILL or a machine crash during the few milliseconds of a write itself can
-leave the file unreadable: HDF5 files appended in place are not crash-safe.
+Root attributes ``schema_version``, ``source``, ``normalization`` and ``settings``; one group
+``/pairs/<name>`` per pair (``pixels``, ``labels``, cues, sizes, K/R/t, optional eigenpairs) and
+``/rejected/<name>``. A pair is written under a temporary name and renamed when complete, so an
+interrupted run loses nothing (layout and guarantees: data/README.md).
 """
 
 from __future__ import annotations

@@ -1,23 +1,9 @@
 """Training inputs at every inlier ratio: which putatives of a prepared pair a sample keeps.
 
-A user feeds LMCNet raw nearest-neighbour putatives (a few percent to a third inliers), or
-matches already filtered by a ratio test, a mutual check or a learned matcher (LightGlue, LoFTR:
-most of them inliers). A model trained on one regime fails on the other (it learns the prior
-"most matches are wrong" and drops good ones from clean inputs). :class:`InlierMix` draws, per
-sample, one of these regimes, from the per-match cues a prepared cache stores (each putative's
-Lowe ratio and mutual-nearest-neighbour flag) and, to reach the cleanest inputs, the labels:
-
-- ``raw``: every putative;
-- ``ratio``: Lowe's ratio test at a threshold drawn in ``ratio_range``;
-- ``mutual``: the mutual nearest neighbours;
-- ``mutual_ratio``: both;
-- ``clean``: a learned matcher's output, simulated: every labelled inlier and as many outliers
-  as give an inlier share drawn in ``clean_range`` (the outliers kept are the ones with the
-  best ratios, the look-alikes a matcher lets through).
-
-The weights of the regimes are relative. A selection with fewer than ``min_matches`` matches
-falls back to ``raw``. The test of this module checks the inlier ratios that come out span the
-configured range.
+A model trained on raw putatives drops good matches from clean inputs and the other way round, so
+:class:`InlierMix` draws one regime per sample from the cache's cues and labels: ``raw``,
+``ratio`` (a threshold in ``ratio_range``), ``mutual``, ``mutual_ratio`` and ``clean`` (a learned
+matcher's output, simulated: inliers and the best-ratio outliers, an inlier share in ``clean_range``).
 """
 
 from __future__ import annotations
