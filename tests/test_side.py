@@ -229,3 +229,22 @@ def test_the_evaluation_pruner_applies_the_refiners_prefilter(tmp_path):
         got = pruner(rec)
         assert np.array_equal(got, want.numpy()), pre
     assert not LMCNetPruner(str(path))(rec)[mutual.numpy() == 0].any()
+
+
+@pytest.mark.parametrize("mode", ["nn", "mnn", "snn", "smnn"])
+def test_lmc_matcher_matches_as_kornia_with_one_distance_matrix_for_matching_and_cues(mode):
+    # a side-information weight: the distance matrix is computed once and handed to kornia's
+    # match function and to descriptor_cues; the matches are kornia's DescriptorMatcher's
+    import kornia.feature as KF
+
+    from lmc_kornia import LMCMatcher
+
+    g = torch.Generator().manual_seed(1)
+    d1, d2 = torch.rand(300, 128, generator=g), torch.rand(320, 128, generator=g)
+    lafs1 = torch.cat([torch.eye(2).repeat(1, 300, 1, 1), torch.rand(1, 300, 2, 1, generator=g) * 400], -1)
+    lafs2 = torch.cat([torch.eye(2).repeat(1, 320, 1, 1), torch.rand(1, 320, 2, 1, generator=g) * 400], -1)
+    r = LMCRefiner(side_info=["ratio", "mutual"], **SMALL)
+    matcher = LMCMatcher(r, match_mode=mode, th=0.95, threshold=0.0)
+    _, idxs = matcher(d1, d2, lafs1, lafs2, hw1=(480, 640), hw2=(480, 640))
+    _, ref = KF.DescriptorMatcher(mode, 0.95)(d1, d2)
+    assert len(ref) > 0 and torch.equal(idxs, ref)

@@ -163,12 +163,25 @@ def disk_lightglue(
         FileNotFoundError: no weights folder (the message says how to get one); ValueError: a
             file whose tensors do not all fit kornia's modules.
     """
+    folder = _weights_folder(weights_dir, (DISK_FILE, DISK_LIGHTGLUE_FILE))
+    return load_disk(folder / DISK_FILE).to(device), lightglue_for_disk(folder, filter_threshold, device)
+
+
+def load_disk(path: str | os.PathLike) -> torch.nn.Module:
+    """kornia's ``DISK`` in eval mode with the weights of one checkpoint file (the authors'
+    ``disk-depth-save.pth`` holds them under ``"extractor"``; a plain state dict works too).
+
+    Raises:
+        FileNotFoundError: no such file.
+    """
     from kornia.feature import DISK
 
-    folder = _weights_folder(weights_dir, (DISK_FILE, DISK_LIGHTGLUE_FILE))
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"DISK weights not found: {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
     disk = DISK()
-    disk.load_state_dict(torch.load(folder / DISK_FILE, map_location="cpu", weights_only=True)["extractor"])
-    return disk.eval().to(device), lightglue_for_disk(folder, filter_threshold, device)
+    disk.load_state_dict(state.get("extractor", state) if isinstance(state, dict) else state)
+    return disk.eval()
 
 
 def _weights_folder(weights_dir: str | os.PathLike | None, files: Sequence[str]) -> Path:

@@ -13,13 +13,30 @@ import os
 from typing import Any
 
 import torch
-from kornia.feature import DescriptorMatcher, get_laf_center, get_laf_orientation, get_laf_scale
+from kornia.feature import (
+    DescriptorMatcher,
+    get_laf_center,
+    get_laf_orientation,
+    get_laf_scale,
+    match_mnn,
+    match_nn,
+    match_smnn,
+    match_snn,
+)
 from torch import Tensor, nn
 
 from lmc_kornia.checks import CHECKS
 from lmc_kornia.model.features import SIFT_STATS, features_for_matches
 from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
+
+#: kornia's DescriptorMatcher modes on a distance matrix computed once: ``(desc1, desc2, th, dm)``
+_MATCH = {
+    "nn": lambda d1, d2, th, dm: match_nn(d1, d2, dm=dm),
+    "mnn": lambda d1, d2, th, dm: match_mnn(d1, d2, dm=dm),
+    "snn": lambda d1, d2, th, dm: match_snn(d1, d2, th, dm=dm),
+    "smnn": lambda d1, d2, th, dm: match_smnn(d1, d2, th, dm=dm),
+}
 
 
 def _pseudo_k(hw: Any, focal_ratio: float, device: torch.device, name: str = "hw") -> Tensor:
@@ -136,7 +153,13 @@ class LMCMatcher(nn.Module):
                 raise ValueError(
                     f"{name} must be (1, N, 2, 3) with N = {n} descriptors, got {tuple(laf.shape)}"
                 )
-        _, idxs = self.matcher(desc1, desc2)
+        side = self.refiner.net.conf.get("side_info") or []
+        dm = None
+        if "ratio" in side or "mutual" in side:  # one distance matrix for the matching and the cues
+            dm = torch.cdist(desc1.float(), desc2.float())
+            _, idxs = _MATCH[self.matcher.match_mode](desc1, desc2, self.matcher.th, dm)
+        else:
+            _, idxs = self.matcher(desc1, desc2)
         dev = desc1.device
         if len(idxs) == 0:
             return torch.zeros(0, 1, device=dev), torch.zeros(0, 2, dtype=torch.long, device=dev)
@@ -177,9 +200,8 @@ class LMCMatcher(nn.Module):
                     }
                 )
             data["image_feats"], data["geom_feats"] = features_for_matches(attrs[0], attrs[1], i0, i1)
-        side = self.refiner.net.conf.get("side_info") or []
-        if "ratio" in side or "mutual" in side:  # the weight reads the descriptors' evidence
-            ratio, mutual = descriptor_cues(desc1, desc2, idxs)
+        if dm is not None:  # the weight reads the descriptors' evidence
+            ratio, mutual = descriptor_cues(desc1, desc2, idxs, dm)
             data.update({k: v for k, v in (("ratio", ratio), ("mutual", mutual)) if k in side})
         out = self.refiner(data)
         keep = out["inliers"]

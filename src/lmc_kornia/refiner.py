@@ -6,8 +6,7 @@ unchanged, plus ``inlier_logits``, ``inlier_probs`` and ``inliers`` :math:`(NC,)
 
 Coordinates are normalised the way the checkpoint was trained (``normalization``):
 ``"intrinsics"`` (``K^{-1}`` with ``K0``/``K1`` :math:`(B, 3, 3)`, relative pose) or ``"image"``
-(``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``, dynamic scenes or no intrinsics); the
-other kind works but warns.
+(``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``, dynamic scenes); the other kind warns.
 """
 
 from __future__ import annotations
@@ -28,6 +27,7 @@ from lmc_kornia.model import LMCNet
 from lmc_kornia.model.export import export_inputs_of
 from lmc_kornia.model.normalization import NORMALIZATIONS, normalize_pixels
 from lmc_kornia.model.side import (
+    LOGIT_CLIP,
     PREFILTERED_LOGIT,
     SIDE_CHANNELS,
     prefilter_mask,
@@ -343,7 +343,7 @@ class LMCRefiner(nn.Module):
 
     def probabilities(self, logits: Tensor) -> Tensor:
         """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
-        return torch.sigmoid(logits.clamp(-10.0, 10.0))
+        return torch.sigmoid(logits.clamp(-LOGIT_CLIP, LOGIT_CLIP))
 
     def forward(self, data: dict[str, Any]) -> dict[str, Any]:
         """Score a kornia matcher's flat output.

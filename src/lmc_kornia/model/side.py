@@ -106,8 +106,10 @@ def side_tensor(
 #: the pre-filters of :func:`prefilter_mask`; ``"auto"``: ``"mutual"`` for weights that read the
 #: mutual flag (selected on the validation scenes: docs/regimes_eval.md), else ``"none"``
 PREFILTERS = ("auto", "none", "mutual")
-#: the logit of a match the pre-filter drops (the probabilities' clip: sigmoid(-10) = 4.5e-5)
-PREFILTERED_LOGIT = -10.0
+#: logits are clipped to ±LOGIT_CLIP before the sigmoid (the reference's clipping)
+LOGIT_CLIP = 10.0
+#: the logit of a match the pre-filter drops: the clip's floor (sigmoid(-10) = 4.5e-5)
+PREFILTERED_LOGIT = -LOGIT_CLIP
 
 
 def resolve_prefilter(prefilter: str, side_info: Sequence[str]) -> str:
@@ -142,19 +144,22 @@ def prefilter_mask(prefilter: str, given: Mapping[str, Tensor | None], mask: Ten
     return mask & (mutual.to(mask.device) > 0.5)
 
 
-def descriptor_cues(desc0: Tensor, desc1: Tensor, idxs: Tensor) -> tuple[Tensor, Tensor]:
+def descriptor_cues(
+    desc0: Tensor, desc1: Tensor, idxs: Tensor, dm: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """``ratio`` and ``mutual`` :math:`(M,)` of matches ``idxs`` :math:`(M, 2)` between descriptors.
 
     Args:
         desc0, desc1: :math:`(N_0, D)`, :math:`(N_1, D)`; idxs: indices into them (kornia's
             matcher output; each ``idxs[:, 0]`` matched to its nearest neighbour, as ``"nn"``,
-            ``"snn"``, ``"mnn"`` give).
+            ``"snn"``, ``"mnn"`` give); dm: their L2 distance matrix :math:`(N_0, N_1)` when the
+            caller has it (None: computed here).
 
     Returns:
         Lowe's ratio ``d1/d2`` of the best two L2 distances of each ``desc0`` row (1 where it
         has no second neighbour or both are 0), and 1.0 where the match is mutual (else 0.0).
     """
-    dm = torch.cdist(desc0.float(), desc1.float())
+    dm = torch.cdist(desc0.float(), desc1.float()) if dm is None else dm.float()
     i0, i1 = idxs[:, 0].long(), idxs[:, 1].long()
     if dm.shape[1] >= 2:
         first, second = dm[i0].topk(2, dim=1, largest=False).values.unbind(1)

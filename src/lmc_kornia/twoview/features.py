@@ -15,7 +15,6 @@ pixels, ``response``, ``size``, ``angle`` (M,) degrees, ``desc`` (M, 128)).
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -34,14 +33,9 @@ def _disk(weights: str | None) -> Any:
     if not weights:
         raise ValueError("detector 'disk' needs weights=<local DISK checkpoint> (nothing is downloaded)")
     if weights not in _DISK:
-        from kornia.feature import DISK
+        from lmc_kornia.adapters import load_disk
 
-        if not Path(weights).is_file():
-            raise FileNotFoundError(f"DISK weights not found: {weights}")
-        state = torch.load(weights, map_location="cpu", weights_only=True)
-        model = DISK()
-        model.load_state_dict(state.get("extractor", state) if isinstance(state, dict) else state)
-        _DISK[weights] = model.eval()
+        _DISK[weights] = load_disk(weights)
     return _DISK[weights]
 
 

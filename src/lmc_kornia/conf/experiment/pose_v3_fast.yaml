@@ -1,8 +1,10 @@
 # @package _global_
-# The weight pose-v3-fast: pose-v3 with 2 LMCBlocks instead of 4 (the network's time about
-# halves, in eager torch and in onnxruntime), distilled from pose-v3 on pose-v3's data; see
-# MODEL_CARD.md. The caches are pose-v3's (conf/experiment/pose_v3.yaml, data/README.md):
-#   python -m lmc_kornia.train +experiment=pose_v3_fast
+# pose-v3 with 2 LMCBlocks instead of 4, distilled from pose-v3 on pose-v3's data: the candidate
+# pose-v3-fast of issue #30. Run once (2026-12-24, 41 min on 2 CPU cores): about 1.3x faster end
+# to end, but 1.5 points of validation AUC@10 below pose-v3 at its F1 threshold (and 3.4 on the
+# held-out sets), so it is not shipped; docs/speed.md has the numbers. The caches are pose-v3's
+# (conf/experiment/pose_v3.yaml, data/README.md):
+#   python -m lmc_kornia.train +experiment=pose_v3_fast callbacks.model_checkpoint.save_top_k=-1
 defaults:
   - pose_v3
 task_name: pose_v3_fast
