@@ -90,6 +90,19 @@ def test_onnxruntime_backend_follows_weight_changes_and_reuses_its_cache(pair, e
         onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
     )
     assert len(set(cache.glob("lmcnet-*.onnx")) - before) == 1  # one file per weight
+    # a replaced submodule and a replaced parameter object (no in-place update) are followed too
+    with torch.no_grad():
+        eager.net.predictor.weight.mul_(-1.0)
+    onnx.net.predictor = copy.deepcopy(eager.net.predictor)
+    torch.testing.assert_close(
+        onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
+    )
+    with torch.no_grad():
+        eager.net.predictor.bias.add_(1.0)
+    onnx.net.predictor.bias = torch.nn.Parameter(eager.net.predictor.bias.detach().clone())
+    torch.testing.assert_close(
+        onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
+    )
 
     import lmc_kornia.model.onnx_backend as backend
 

@@ -31,6 +31,18 @@ from lmc_kornia.model.network import LMCNet
 OPSET = 18
 
 
+#: submodule assignments anywhere in the process (a global torch hook that changes nothing): an
+#: OnnxNetwork lists its network's tensors again when the count moves
+_SUBMODULES_SET = [0]
+
+
+def _count_submodule(module: torch.nn.Module, name: str, submodule: torch.nn.Module | None) -> None:
+    _SUBMODULES_SET[0] += 1
+
+
+torch.nn.modules.module.register_module_module_registration_hook(_count_submodule)
+
+
 def onnx_cache_dir() -> Path:
     """``$LMC_KORNIA_CACHE/onnx``, else ``$XDG_CACHE_HOME/lmc_kornia/onnx`` (``~/.cache`` by default)."""
     root = os.environ.get("LMC_KORNIA_CACHE")
@@ -122,6 +134,8 @@ class OnnxNetwork:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else onnx_cache_dir()
         self._model: bytes | Path | None = None
         self._stamp: tuple = ()
+        self._listed = -1
+        self._dicts: list[dict] = []
         self._sessions: dict[int, object] = {}
         self.path: Path | None = None
         self._refresh()
@@ -129,6 +143,7 @@ class OnnxNetwork:
     def __getstate__(self) -> dict:  # sessions do not pickle or deepcopy; made again on use
         state = dict(self.__dict__)
         state["_sessions"], state["_ort"] = {}, None
+        state["_listed"], state["_dicts"] = -1, []  # listed again from the copy's own modules
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -136,8 +151,14 @@ class OnnxNetwork:
         self._ort = _import_onnxruntime()
 
     def _weights_stamp(self) -> tuple:
-        # in-place updates (load_state_dict, an optimizer step) bump a tensor's version counter
-        return tuple((id(t), t._version) for t in self.net.state_dict(keep_vars=True).values())
+        # in-place updates (load_state_dict, an optimizer step) bump a tensor's version counter, a
+        # replaced tensor changes its id. Read from the modules' own parameter and buffer dicts,
+        # listed again after any submodule assignment in the process (_SUBMODULES_SET): walking
+        # state_dict() on every call took 9 % of a call at N = 600
+        if self._listed != _SUBMODULES_SET[0] or not self._dicts:
+            self._listed = _SUBMODULES_SET[0]
+            self._dicts = [d for m in self.net.modules() for d in (m._parameters, m._buffers)]
+        return tuple((id(t), t._version) for d in self._dicts for t in d.values() if t is not None)
 
     def _refresh(self) -> None:
         stamp = self._weights_stamp()
