@@ -553,3 +553,18 @@ def test_distillation_alone_moves_the_students_logits_towards_the_teachers(tmp_p
     with torch.no_grad():
         after = float(distillation_loss(module(batch), target, batch["mask"]))
     assert after < before - 0.01, (before, after)
+
+
+def test_a_teacher_on_another_graph_computes_its_own_eigenpairs(tmp_path):
+    # the batch's eigenpairs are those of the student's graph; a teacher with another sigma
+    # must not be fed them
+    teacher = LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4, sigma=0.3)
+    path = teacher.save_pretrained(tmp_path / "teacher.pt")
+    student = LMCLightningModule(
+        model={"channels": 8, "clusters": 4, "num_blocks": 1, "k_e": 4}, distill_from=str(path)
+    )
+    batch = _batch(side=False)
+    batch["eigvals"], batch["eigvecs"] = student.net.graph_inputs(batch["xs"], batch["mask"])
+    with torch.no_grad():
+        ref = teacher.net.eval()(batch["xs"], mask=batch["mask"])
+    torch.testing.assert_close(student._teacher_logits(batch), ref)

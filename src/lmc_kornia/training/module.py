@@ -28,6 +28,8 @@ from lmc_kornia.twoview.metrics import PairF1, PoseAUC
 
 log = logging.getLogger(__name__)
 
+#: the LMCNet options that decide the kNN graph and its eigenpairs (those of data.eig)
+_GRAPH_KEYS = ("knn", "sigma", "min_weight", "laplacian", "k_e")
 #: thresholds on sigmoid(logit) at which validation scores every pair (the module's own is added)
 THRESHOLD_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 0.98)
 
@@ -124,7 +126,8 @@ class LMCLightningModule(L.LightningModule):
 
     def _teacher_logits(self, batch: dict[str, Tensor]) -> Tensor:
         teacher = self._teacher[0].to(batch["xs"].device)
-        same_eig = teacher.conf["k_e"] == self.net.conf["k_e"] and teacher.conf["knn"] == self.net.conf["knn"]
+        # the batch's eigenpairs are the student's graph's: the teacher reuses them only on the same graph
+        same_eig = all(teacher.conf[k] == self.net.conf[k] for k in _GRAPH_KEYS)
         with torch.no_grad(), full_precision(batch["xs"].device):
             return teacher(
                 batch["xs"],
