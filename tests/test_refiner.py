@@ -133,6 +133,13 @@ def test_guards():
         )
     with pytest.raises(ValueError, match="K0 must have shape"):
         ref({"keypoints0": good, "keypoints1": good, "K0": torch.eye(4)[None], "K1": _k()})
+    # score(): padded batches, the same checks as everywhere (lmc_kornia.checks.check_points)
+    with pytest.raises(ValueError, match=r"kpts0 \(pixels\) must have shape \(B, N, 2\)"):
+        ref.score(torch.rand(1, 10, 3), torch.rand(1, 10, 3), K0=_k(), K1=_k())
+    with pytest.raises(ValueError, match="kpts1 .* floating-point"):
+        ref.score(good[None], torch.ones(1, 10, 2, dtype=torch.long), K0=_k(), K1=_k())
+    with pytest.raises(ValueError, match="kpts0 .* must be a torch.Tensor"):
+        ref.score(good[None].numpy(), good[None], K0=_k(), K1=_k())
     with pytest.raises(ValueError, match="normalization"):
         LMCRefiner(normalization="pixels")
 

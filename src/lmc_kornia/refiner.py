@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from lmc_kornia.checks import check_finite_rows, check_mask
+from lmc_kornia.checks import check_finite_rows, check_mask, check_points
 from lmc_kornia.files import atomic_path
 from lmc_kornia.flat import FlatLayout, flat_matches, gather_rows, pack_rows, scatter_rows
 from lmc_kornia.model import LMCNet
@@ -268,12 +268,8 @@ class LMCRefiner(nn.Module):
             other, with fewer than ``k_e`` the graph keeps as many eigenpairs as matches; N = 0
             gives :math:`(B, 0)`.
         """
-        for name, k in (("kpts0", kpts0), ("kpts1", kpts1)):
-            if not isinstance(k, Tensor) or k.dim() != 3 or k.shape[-1] != 2:
-                shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
-                raise ValueError(f"{name} must have shape (B, N, 2) in pixels, got {shape}")
-            if not k.is_floating_point():
-                raise ValueError(f"{name} must be a floating-point tensor, got {k.dtype}")
+        check_points(kpts0, "kpts0 (pixels)", dim=2)
+        check_points(kpts1, "kpts1 (pixels)", dim=2)
         if kpts0.shape != kpts1.shape:
             raise ValueError(
                 f"kpts0 and kpts1 must have the same shape, got {tuple(kpts0.shape)} and {tuple(kpts1.shape)}"
