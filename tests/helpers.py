@@ -59,6 +59,8 @@ def compose(
     With ``out_dir`` the Hydra runtime config is set too (as ``@hydra.main`` would), so that
     ``${hydra:runtime.output_dir}`` resolves to it.
     """
+    import lmc_kornia.cli.train  # noqa: F401  (stores model/lmcnet_defaults, as the command does)
+
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
         cfg = hydra_compose(config, overrides=list(overrides), return_hydra_config=out_dir is not None)

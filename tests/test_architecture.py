@@ -150,3 +150,22 @@ def test_no_module_of_the_package_is_over_400_lines():
         if (n := len(path.read_text().splitlines())) > 400
     }
     assert not long, f"modules over 400 lines (split them by what they do): {long}"
+
+
+def test_prose_is_at_most_a_fifth_of_the_package(tmp_path):
+    """Issue #28: docstrings and comments say what and why in a few lines; measurements live in
+    docs/ (benchmarks/prose_share.py counts the lines)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "prose_share.py"
+    spec = importlib.util.spec_from_file_location("prose_share", path)
+    assert spec is not None and spec.loader is not None
+    prose_share = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prose_share)
+    rows = [prose_share.prose_lines(p) for p in sorted(PACKAGE.rglob("*.py"))]
+    prose, total = sum(r[0] for r in rows), sum(r[1] for r in rows)
+    assert prose / total <= 0.20, f"{prose} of {total} non-blank lines of src/ are prose ({prose / total:.1%})"
+    # the measure itself: a docstring and a comment line count, code does not
+    sample = tmp_path / "sample.py"
+    sample.write_text('"""One.\n\nTwo."""\n\n# a comment\nx = 1  # trailing: code\n')
+    assert prose_share.prose_lines(sample) == (3, 4)

@@ -147,8 +147,13 @@ def test_the_readmes_torch_bounds_are_pyprojects():
     assert f"`{torch_spec.replace(' ', '')}`" in (ROOT / "README.md").read_text()
 
 
-def test_the_model_config_file_is_the_networks_default_conf():
+def test_the_model_config_is_the_networks_default_conf(compose):
+    """conf/model/lmcnet.yaml extends LMCNet.default_conf (a new switch is written once, in the
+    network) and every key takes a ``model.<key>=`` override."""
     from lmc_kornia import LMCNet
 
-    yaml = OmegaConf.to_container(OmegaConf.load(CONF / "model" / "lmcnet.yaml"))
-    assert yaml == LMCNet.default_conf
+    assert OmegaConf.to_container(compose("train", []).model) == LMCNet.default_conf
+    assert "channels" not in OmegaConf.load(CONF / "model" / "lmcnet.yaml")
+    cfg = compose("train", ["model.k_e=16", "model.side_info=[ratio]"])
+    assert cfg.model.k_e == 16 and list(cfg.model.side_info) == ["ratio"]
+    assert OmegaConf.to_container(compose("train", []).model) == LMCNet.default_conf  # not mutated

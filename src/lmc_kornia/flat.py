@@ -1,9 +1,5 @@
-"""kornia's flat match lists as padded batches: ``(NC, ...)`` rows with ``batch_indexes`` ↔ ``(B, N, ...)``.
-
-kornia's matchers return every pair's matches in one flat list with an item id per row; LMCNet
-runs on a padded batch with a mask. :class:`FlatLayout` maps one to the other and back, padding
-only the items that have matches (a batch of a few large ids stays small).
-"""
+"""kornia's flat match lists (``(NC, ...)`` with ``batch_indexes``) ↔ padded batches ``(B, N, ...)``
+with a mask, padding only the items that have matches."""
 
 from __future__ import annotations
 
@@ -57,13 +53,8 @@ class FlatLayout:
         return x[self.item, self.pos]
 
     def per_item(self, data: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
-        """``data[key]`` for the items that have matches: a per-item tensor of ``n_ids`` rows
-        (``K*`` :math:`(B, 3, 3)`, ``hw*`` :math:`(B, 2)`) keeps the rows in ``ids``; one row
-        or a non-tensor value is kept as it is.
-
-        Raises:
-            ValueError: a per-item tensor whose row count is neither 1 nor ``n_ids``.
-        """
+        """``data[key]`` for the items that have matches (rows ``ids`` of a per-item tensor; one row
+        or a non-tensor kept); ValueError for a row count neither 1 nor ``n_ids``."""
         b, out = self.n_ids, {}
         for key in keys:
             v = data.get(key)
@@ -82,9 +73,7 @@ class FlatLayout:
 def pack_rows(keep: Tensor) -> tuple[Tensor, Tensor]:
     """The rows ``keep`` :math:`(B, N)` marks, packed to the front of each item.
 
-    Returns:
-        ``idx`` :math:`(B, N')` long, the kept rows' positions in their order (padding slots
-        point at row 0), and their mask :math:`(B, N')`; ``N'`` the largest item's count.
+    Returns ``idx`` :math:`(B, N')` (padding slots point at row 0) and its mask :math:`(B, N')`.
     """
     counts = keep.sum(1)
     order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)
@@ -97,10 +86,7 @@ def flat_matches(data: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor]:
     """``keypoints0``, ``keypoints1`` :math:`(NC, 2)` and ``batch_indexes`` :math:`(NC,)` (long,
     zeros when absent) of a kornia matcher's dict, checked.
 
-    Raises:
-        ValueError: naming the key: a missing keypoint key, kornia's matcher-slot spelling
-            (``K2``/``hw2``), wrong shapes (batched LightGlue features get a hint), or
-            ``batch_indexes`` that are not integers of shape :math:`(NC,)`.
+    Raises ValueError naming the key: missing, ``K2``/``hw2`` spellings, or wrong shapes.
     """
     for key in ("keypoints0", "keypoints1"):
         if key not in data:

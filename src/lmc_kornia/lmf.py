@@ -1,14 +1,6 @@
-"""Laplacian Motion Fitting (Algorithm 1 of the paper), a handcrafted correspondence pruner.
-
-For correspondences ``(x0, y0, x1, y1)`` the motion is ``m = (x1 − x0, y1 − y0)``. Inliers
-of a rigid or smoothly deforming scene move coherently on the kNN graph of the
-correspondences, so the smooth field ``s = R(η) m`` (Proposition 1, ``R(η) = U diag(1 /
-(1 + ηλ)) Uᵀ`` with the ``k_e`` smallest Laplacian eigenpairs) stays close to their motion,
-while an outlier's motion is far from it: its residual ``‖s − m‖`` is large.
-
-The decision ``‖s − m‖ < ε`` needs the residuals to far less than ε, not the eigenpairs to the
-network's 1e-6, so the k_e = 128 eigenpairs are solved in float32 to ``solver_tol`` = 1e-4 (the
-same decisions as dense float64 ones: docs/speed.md); ``precise=True`` solves as the network does.
+"""Laplacian Motion Fitting (Algorithm 1), a handcrafted pruner: the motion ``m = (x1 − x0, y1 − y0)``
+smoothed on the kNN graph, ``s = U diag(1 / (1 + ηλ)) Uᵀ m`` (Proposition 1); an outlier's residual
+``‖s − m‖`` is large. The eigenpairs are solved in float32 to 1e-4 (the same decisions as float64).
 """
 
 from __future__ import annotations
@@ -47,22 +39,14 @@ def laplacian_motion_fitting(
     """Score correspondences by their motion residual (Algorithm 1; paper defaults).
 
     Args:
-        xs: :math:`(B, N, 4)` correspondences in normalised coordinates.
-        k_e: eigenpairs kept (128 in the paper's LMF).
-        eta: smoothness weight η of Eq. (2).
-        threshold: ε; a correspondence with ``‖R(η)m − m‖ < ε`` is an inlier.
+        xs: :math:`(B, N, 4)` normalised; mask: :math:`(B, N)` real rows.
+        k_e, eta, threshold: eigenpairs (128), η of Eq. (2), ε of ``‖R(η)m − m‖ < ε``.
         knn, sigma, min_weight, laplacian: the graph (:func:`lmc_kornia.graph.graph_laplacian`).
-        mask: :math:`(B, N)` bool real rows of a padded batch.
-        spectral: ``"eig"`` (the paper) or ``"solve"`` (exact ``(I + ηL)^{-1} m``).
-        eig_method: see :func:`lmc_kornia.graph.laplacian_eigenpairs`.
-        solver_tol: the eigenpairs' relative residual (Chebyshev path; see the module docstring).
-        precise: float64 operator and the network's 1e-6 tolerance instead.
+        spectral: ``"eig"`` or ``"solve"``; eig_method, solver_tol: the eigen-solve's.
+        precise: float64 and the network's 1e-6 tolerance.
 
     Returns:
-        dict with ``residual`` :math:`(B, N, 2)` ``= R(η)m − m``, ``score`` :math:`(B, N)` its
-        norm and ``inliers`` :math:`(B, N)` bool (false on padding rows). The residuals are
-        taken in float64 (the smoothing in float32 unless ``precise``); returned in ``xs``'s
-        dtype for float32/float64 input, in float32 for 16-bit input.
+        ``residual`` :math:`(B, N, 2)`, ``score`` :math:`(B, N)` its norm, ``inliers`` (bool).
 
     Example:
         >>> out = laplacian_motion_fitting(torch.rand(1, 500, 4))
@@ -104,12 +88,7 @@ def laplacian_motion_fitting(
 
 
 class LaplacianMotionFitting(nn.Module):
-    """Module form of :func:`laplacian_motion_fitting` (kornia's function + module pairs).
-
-    Args: the keyword arguments of :func:`laplacian_motion_fitting`, fixed at construction.
-
-    Shape: ``forward(xs (B, N, 4), mask=None)`` returns the same dict.
-    """
+    """:func:`laplacian_motion_fitting` as a module (its keyword arguments fixed): ``forward(xs, mask)``."""
 
     def __init__(self, k_e: int = 128, eta: float = 10.0, threshold: float = 0.025, **graph: object) -> None:
         super().__init__()

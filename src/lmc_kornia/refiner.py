@@ -1,12 +1,8 @@
 """LMCRefiner: LMCNet as a drop-in after kornia's matchers (LoFTR, LocalFeatureMatcher, LightGlue).
 
-It takes the flat dict a kornia matcher returns (``keypoints0``/``keypoints1`` :math:`(NC, 2)`
-in pixels, ``batch_indexes`` :math:`(NC,)`, ...) and returns the same dict, every input key
-unchanged, plus ``inlier_logits``, ``inlier_probs`` and ``inliers`` :math:`(NC,)`.
-
-Coordinates are normalised the way the checkpoint was trained (``normalization``):
-``"intrinsics"`` (``K^{-1}`` with ``K0``/``K1`` :math:`(B, 3, 3)`, relative pose) or ``"image"``
-(``hw0``/``hw1`` image sizes ``(H, W)`` to ``[-1, 1]``, dynamic scenes); the other kind warns.
+It returns a kornia matcher's flat dict with ``inlier_logits``, ``inlier_probs`` and ``inliers``
+:math:`(NC,)` added. Coordinates are normalised as the weight was trained: ``"intrinsics"``
+(``K0``/``K1``, relative pose) or ``"image"`` (``hw0``/``hw1`` to ``[-1, 1]``, dynamic scenes).
 """
 
 from __future__ import annotations
@@ -52,16 +48,11 @@ class LMCRefiner(nn.Module):
     Args:
         pretrained: None (random weights), a known name (:func:`known_weights`) or a path to a
             checkpoint in our format or the authors'.
-        threshold: inlier threshold on ``sigmoid(logit)``; None (the default): the checkpoint's
-            (its validation-tuned value), or 0.95 (the reference's) without one.
-        normalization: ``"intrinsics"`` or ``"image"`` (see the module docstring); a loaded
-            checkpoint's own value wins.
-        backend: ``"torch"`` (eager) or ``"onnxruntime"``: inference runs the network exported to
-            ONNX in onnxruntime (:meth:`set_backend`).
-        prefilter: ``"auto"`` (the default: ``"mutual"`` for weights that read the mutual flag),
-            ``"none"`` or ``"mutual"``: score only the mutual nearest neighbours among matches
-            given with ``mutual`` flags, the others get logit -10
-            (:func:`~lmc_kornia.model.side.prefilter_mask`).
+        threshold: on ``sigmoid(logit)``; None: the checkpoint's validation-tuned one (else 0.95).
+        normalization: ``"intrinsics"`` or ``"image"``; a loaded checkpoint's own value wins.
+        backend: ``"torch"`` or ``"onnxruntime"`` (:meth:`set_backend`).
+        prefilter: ``"auto"`` (``"mutual"`` for weights reading the mutual flag), ``"none"`` or
+            ``"mutual"``: only mutual matches are scored, the rest get logit -10.
         **model_conf: :class:`~lmc_kornia.model.LMCNet` options (ignored with ``pretrained``).
 
     Example:
@@ -106,11 +97,10 @@ class LMCRefiner(nn.Module):
         self.prefilter = resolve_prefilter(prefilter, self.net.conf["side_info"])
 
     def set_backend(self, backend: str, cache_dir: str | os.PathLike | None = None) -> LMCRefiner:
-        """Run inference eagerly (``"torch"``) or in onnxruntime (``"onnxruntime"``); returns ``self``.
+        """Run inference eagerly (``"torch"``) or in onnxruntime; returns ``self``.
 
-        With ``"onnxruntime"`` the network is exported once per weight (cached in ``cache_dir``;
-        :class:`~lmc_kornia.model.onnx_backend.OnnxNetwork`) and eval-mode, no-gradient float32
-        CPU calls run it there, the rest eagerly; the logits agree with eager ones to ~1e-4.
+        ``"onnxruntime"`` exports the network once per weight (cached in ``cache_dir``) and runs
+        eval-mode, no-gradient float32 CPU calls there (logits within ~1e-4 of eager ones).
 
         Raises:
             ValueError: an unknown backend, or ``"onnxruntime"`` for a ``spectral="solve"`` model.
@@ -137,15 +127,13 @@ class LMCRefiner(nn.Module):
         backend: str = "torch",
         prefilter: str = "auto",
     ) -> LMCRefiner:
-        """Load a named weight, our plain checkpoint or the authors' checkpoint; strict.
+        """Load a named weight (``pose-v3`` or ``pose_v3``), our checkpoint or the authors'; strict.
 
-        ``device=`` (kornia's spelling) moves the refiner there after loading; ``backend=`` and
-        ``prefilter=`` are the constructor's. Names also take the ``torch.hub`` spelling
-        (``pose_v2`` for ``pose-v2``).
+        ``device=`` moves it there after loading; ``backend=``, ``prefilter=``: the constructor's.
 
         Raises:
-            ValueError: unknown name (the message lists the known ones), a file of neither
-                format, or weights that do not fit the recorded architecture.
+            ValueError: an unknown name (listing the known ones), a file of neither format, or
+                weights that do not fit the recorded architecture.
         """
         src = resolve_weight(name_or_path)
         if isinstance(src, str):
@@ -205,8 +193,7 @@ class LMCRefiner(nn.Module):
         }
 
     def save_pretrained(self, path: str | os.PathLike, meta: Mapping[str, Any] | None = None) -> Path:
-        """Write :meth:`checkpoint_dict` to ``path`` (loadable with ``weights_only=True``),
-        atomically: a kill or a full disk during the write leaves a previous file intact."""
+        """Write :meth:`checkpoint_dict` to ``path`` atomically (``weights_only=True`` loads it)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
@@ -257,16 +244,12 @@ class LMCRefiner(nn.Module):
             K0, K1: :math:`(B, 3, 3)` (or (3, 3)) intrinsics, or hw0, hw1: ``(H, W)`` or :math:`(B, 2)`.
             image_feats, geom_feats: LMCNet-F inputs :math:`(B, N, 134)`, :math:`(B, N, 2)`.
             ratio, mutual, match_scores: side information :math:`(B, N)` for weights trained
-                with it (``refiner.net.conf["side_info"]``; :mod:`lmc_kornia.model.side`):
-                Lowe's ``d1/d2`` and the mutual flag of descriptor matching, or a learned
-                matcher's confidence in [0, 1]. Coordinates-only weights ignore them. With
-                ``prefilter="mutual"`` only the rows with ``mutual`` 1 are scored.
+                with it (``net.conf["side_info"]``): Lowe's ``d1/d2``, the mutual flag, or a
+                learned matcher's confidence in [0, 1]; coordinates-only weights ignore them.
 
         Returns:
-            :math:`(B, N)` logits (0 on padding, -10 on rows the pre-filter dropped). Any N >= 1
-            works: with fewer than ``knn + 1`` matches every match is a neighbour of every
-            other, with fewer than ``k_e`` the graph keeps as many eigenpairs as matches; N = 0
-            gives :math:`(B, 0)`.
+            :math:`(B, N)` logits (0 on padding, -10 where the pre-filter dropped a row); any
+            N >= 1 works (fewer than ``knn + 1`` or ``k_e`` matches too), N = 0 gives :math:`(B, 0)`.
         """
         check_points(kpts0, "kpts0 (pixels)", dim=2)
         check_points(kpts1, "kpts1 (pixels)", dim=2)
@@ -312,7 +295,6 @@ class LMCRefiner(nn.Module):
         inputs = {"image_feats": image_feats, "geom_feats": geom_feats, "side": side}
         if keep is m:
             return self._logits(xs, mask, grad, **inputs)
-        # the pre-filter's rows only, packed: the graph and the network see fewer matches
         idx, packed = pack_rows(keep)
         out = torch.where(m, PREFILTERED_LOGIT, 0.0).to(xs.dtype)
         if idx.shape[1] == 0:
@@ -325,16 +307,14 @@ class LMCRefiner(nn.Module):
         """The network's logits :math:`(B, N)`, in onnxruntime where the backend and inputs allow."""
         if self.training or grad:
             return self.net(xs, mask=mask, **inputs)
-        # inference (eval mode, inputs without gradients): no autograd graph is kept; at
-        # N = 20000 that is the difference between 0.4 and 2.7 GB of peak memory
+        # no autograd graph at inference (at N = 20000: 0.4 instead of 2.7 GB peak)
         with torch.no_grad():
             if self._onnx is not None and self._onnx.supports(xs):
                 return self._onnx(xs, mask, **inputs)
             return self.net(xs, mask=mask, **inputs)
 
     def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
-        """Every input of the exported network (:mod:`lmc_kornia.model.export`) for one pair of
-        :meth:`forward`'s dict: :func:`~lmc_kornia.model.export.export_inputs_of`."""
+        """The exported network's inputs for one pair of :meth:`forward`'s dict."""
         return export_inputs_of(self, data)
 
     def probabilities(self, logits: Tensor) -> Tensor:
@@ -345,17 +325,14 @@ class LMCRefiner(nn.Module):
         """Score a kornia matcher's flat output.
 
         Args:
-            data: ``keypoints0``, ``keypoints1`` :math:`(NC, 2)` pixels; optional
-                ``batch_indexes`` :math:`(NC,)` (default all 0), ``K0``/``K1``
-                :math:`(B, 3, 3)` or ``hw0``/``hw1`` ``(H, W)`` / :math:`(B, 2)`, and for
-                LMCNet-F ``image_feats`` :math:`(NC, 134)`, ``geom_feats`` :math:`(NC, 2)`, and
-                side information ``ratio``, ``mutual``, ``match_scores`` :math:`(NC,)` (see
-                :meth:`score`). Other keys (``confidence``, ``lafs0``, ...) are passed through untouched.
+            data: ``keypoints0``, ``keypoints1`` :math:`(NC, 2)` pixels; optional ``batch_indexes``
+                :math:`(NC,)`, ``K0``/``K1`` or ``hw0``/``hw1``, and :math:`(NC, ...)` rows of
+                :meth:`score`'s ``image_feats``, ``geom_feats``, ``ratio``, ``mutual``,
+                ``match_scores``. Other keys are passed through.
 
         Returns:
-            a new dict: every input key, plus ``inlier_logits``, ``inlier_probs`` (float)
-            and ``inliers`` (bool), all :math:`(NC,)`, on the input's device. In eval mode with
-            inputs that need no gradient, no autograd graph is built.
+            a new dict: every input key plus ``inlier_logits``, ``inlier_probs``, ``inliers``
+            (bool), all :math:`(NC,)`.
         """
         k0, k1, bidx = flat_matches(data)
         nc = k0.shape[0]

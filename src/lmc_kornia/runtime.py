@@ -1,9 +1,4 @@
-"""Process settings: glibc's malloc trimming (:func:`tune_malloc`), torch threads, the commands' device.
-
-Torch has no caching allocator on the CPU, and glibc's trimming gives freed activations back to
-the system after every forward, to be page-faulted in again; torch exposes no allocator setting,
-so :func:`tune_malloc` raises glibc's threshold (the gain is measured in docs/speed.md).
-"""
+"""Process settings: glibc's malloc trimming (:func:`tune_malloc`), torch threads, the commands' device."""
 
 from __future__ import annotations
 
@@ -26,26 +21,11 @@ _USER_SETTINGS = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TO
 def tune_malloc(trim_threshold_mib: int = 128, mmap_threshold_mib: int = 32) -> bool:
     """Keep freed heap memory in this process instead of giving it back after every op (glibc).
 
-    Calls glibc's ``mallopt``: buffers below ``mmap_threshold_mib`` come from the heap (glibc's
-    own upper limit for its adaptive threshold, fixed from the start), and free memory at the
-    top of the heap is returned to the system only beyond ``trim_threshold_mib``. The process
-    then keeps up to that much more resident memory. Affects the whole process (and processes
-    forked from it later), so the package never calls it on import; ``python -m
-    lmc_kornia.train|evaluate|prepare`` and ``benchmarks/bench_core.py`` do. Call it once, early,
-    in a CPU inference process.
-
-    Args:
-        trim_threshold_mib: free memory kept at the top of the heap, MiB (>= 1).
-        mmap_threshold_mib: allocations at least this large are mapped separately, MiB (1-32).
-
-    Returns:
-        True if applied; False where it does nothing: not Linux, no glibc (e.g. musl), or the
-        user has chosen already (``GLIBC_TUNABLES`` with ``glibc.malloc``, or a ``MALLOC_*_``
-        variable). With another allocator preloaded (``LD_PRELOAD``) it configures glibc's
-        unused one: harmless.
-
-    Raises:
-        ValueError: a threshold out of range.
+    Torch has no CPU caching allocator: glibc gives freed activations back after every forward, to
+    be page-faulted in again. ``mallopt`` keeps up to ``trim_threshold_mib`` (>= 1) free at the
+    heap top and maps only allocations of ``mmap_threshold_mib`` (1-32) or more. Process-wide, so
+    never called on import (the commands do). Returns False where it does nothing (not glibc, or
+    the user's own ``GLIBC_TUNABLES``/``MALLOC_*_``); ValueError for a threshold out of range.
     """
     if trim_threshold_mib < 1:
         raise ValueError(f"trim_threshold_mib must be >= 1, got {trim_threshold_mib}")
@@ -92,10 +72,8 @@ def available_cpus() -> int:
 def match_threads_to_cpus() -> int:
     """Lower torch's intra-op thread count to :func:`available_cpus` where it is higher.
 
-    torch sizes its OpenMP pool by the machine's cores, not by the CPUs a container or a job
-    scheduler grants: more threads than CPUs make every parallel region wait for descheduled
-    threads (docs/speed.md, "Kernels"). Only lowered, and left alone where ``OMP_NUM_THREADS`` is set
-    (the user's choice). The commands call it at start. Returns the thread count in use.
+    torch counts the machine's cores, not the CPUs a container grants; left alone where
+    ``OMP_NUM_THREADS`` is set. Returns the thread count in use.
     """
     import torch
 
@@ -107,12 +85,8 @@ def match_threads_to_cpus() -> int:
 
 
 def resolve_device(device: Any) -> Any:
-    """The ``device=`` of the commands as a ``torch.device``: ``None`` or ``"auto"``: CUDA when
-    available, else the CPU; else ``torch.device(device)``.
-
-    Raises:
-        ValueError: an unknown device name, or CUDA asked for where there is none.
-    """
+    """The commands' ``device=`` (None/``"auto"``: CUDA if available, else the CPU); ValueError for an
+    unknown name or CUDA where there is none."""
     import torch
 
     if device is None or device == "auto":

@@ -26,6 +26,7 @@ from typing import Any
 import hydra
 import lightning as L
 import torch
+from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
@@ -34,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lmc_kornia.cli.entry_points import user_errors
 from lmc_kornia.files import write_text_atomic
+from lmc_kornia.model import LMCNet
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import match_threads_to_cpus, tune_malloc
 from lmc_kornia.training.checkpoints import RunSettings
@@ -42,6 +44,10 @@ from lmc_kornia.training.thresholds import tune_threshold
 from lmc_kornia.training.warm_start import init_from
 
 log = logging.getLogger(__name__)
+
+#: ``conf/model/lmcnet.yaml`` extends this node, so that every key of ``LMCNet.default_conf`` takes a
+#: ``model.<key>=`` override and a new switch is written once, in the network
+ConfigStore.instance().store(group="model", name="lmcnet_defaults", node=LMCNet.default_conf)
 
 
 def _instantiate_group(group: DictConfig | None) -> list[Any]:

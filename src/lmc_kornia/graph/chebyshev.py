@@ -1,10 +1,6 @@
-"""Batched Chebyshev-filtered subspace iteration for the smallest eigenpairs of sparse Laplacians.
-
-Zhou, Saad, Tiago & Chelikowsky (J. Comput. Phys. 2006), on a batch's block-diagonal CSR
-Laplacian: sparse products with an ``N x p`` block, linear in N. No library offers it for a batch
-of sparse matrices on CPU and CUDA. The entry point is :func:`eigs_chebyshev`
-(:func:`~lmc_kornia.graph.eigensolver.laplacian_eigenpairs` calls it); how each step was chosen
-and what it costs: docs/speed.md.
+"""Batched Chebyshev-filtered subspace iteration (Zhou, Saad et al., J. Comput. Phys. 2006) for the
+smallest eigenpairs of a batch's block-diagonal CSR Laplacian, linear in N. Written here: no
+library offers it for a batch of sparse matrices on CPU and CUDA. Entry: :func:`eigs_chebyshev`.
 """
 
 from __future__ import annotations
@@ -45,15 +41,9 @@ def _scaled_gram(y: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _ritz_coefficients(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Rayleigh-Ritz of ``L`` on ``span(y)`` for a block :math:`(B, N, p)`, in factored form.
-
-    Returns ``(θ, Y, LY, V)``: Ritz values :math:`(B, p)` ascending, a basis ``Y`` of the span,
-    ``LY`` (both :math:`(B, N, p)`) and coefficients ``V`` :math:`(B, p, p)`: the Ritz vectors are
-    ``X = Y V`` and ``LX = LY V`` (factored: callers often need only some columns). The
-    projection uses a whitening ``W`` of ``S' = D yᵀy D``: ``D R^{-T}`` from its Cholesky factor
-    where that is well conditioned, else ``D V Λ^{-1/2}`` from its eigenpairs, else a Householder
-    QR of ``y`` first (``Y`` is then that ``Q``).
-    """
+    """Rayleigh-Ritz of ``L`` on ``span(y)`` :math:`(B, N, p)`: ``(θ, Y, LY, V)`` with Ritz values
+    ascending, a basis ``Y``, ``LY`` and ``V`` such that the Ritz vectors are ``Y V``. Whitened by
+    the Cholesky factor of ``D yᵀy D``, else its eigenpairs, else a QR of ``y``."""
     ly = lap.matvec(y)
     yt = y.transpose(1, 2)
     scale, scaled = _scaled_gram(y)
@@ -84,12 +74,8 @@ def _ritz_coefficients(lap: GraphLaplacian, y: Tensor) -> tuple[Tensor, Tensor, 
 def lanczos_upper_bound(
     lap: GraphLaplacian, steps: int = 10, seed: int = 0, gershgorin: Tensor | None = None
 ) -> Tensor:
-    """Upper estimate of the largest eigenvalue of every item, :math:`(B,)`.
-
-    ``steps`` Lanczos steps from a random start; the largest Ritz value plus its residual norm
-    (Zhou, Saad et al. 2006, Sec. 4), capped by the Gershgorin bound ``gershgorin``
-    (``lap.upper_bound()`` when None), which overestimates ``λ_max`` by ~50 %.
-    """
+    """Upper estimate of every item's ``λ_max`` :math:`(B,)`: the top Ritz value of ``steps``
+    Lanczos steps plus its residual (Zhou, Saad et al. 2006, Sec. 4), capped by Gershgorin's."""
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
     gersh = lap.upper_bound() if gershgorin is None else gershgorin
@@ -111,22 +97,15 @@ def lanczos_upper_bound(
     off = torch.stack(betas[:-1], 1) if steps > 1 else torch.zeros(b, 0, dtype=dtype, device=dev)
     t = torch.diag_embed(torch.stack(alphas, 1)) + torch.diag_embed(off, 1) + torch.diag_embed(off, -1)
     theta, s = torch.linalg.eigh(t)
-    # the largest Ritz value plus its residual norm |β_k s_k|: a bound that holds unless the
-    # start vector missed the top eigenvector; _eigs_chebyshev checks for that and falls back
+    # a bound unless the start missed the top eigenvector (_subspace_iteration then falls back)
     return torch.minimum(theta[:, -1] + betas[-1] * s[:, -1, -1].abs(), gersh)
 
 
 def _chebyshev_filter(
     lap: GraphLaplacian, rows: Tensor, x: Tensor, degree: int, cut: Tensor, upper: Tensor
 ) -> Tensor:
-    """Chebyshev filter ``T_m(M) x``, ``M = (L − cI)/e`` mapping ``[cut, upper]`` to ``[−1, 1]``.
-
-    ``x``: :math:`(B N, p)`; ``cut``/``upper``: :math:`(B,)`; ``rows``: row of every stored
-    entry of ``lap.matrix``. ``T_m`` stays within ±1 on the damped interval and amplifies the
-    wanted low end. One fused sparse ``addmm`` per degree, ``y_{j+1} = 2 M y_j − y_{j−1}``; both
-    iterates are divided by their columns' 1-norms before any could have grown by 1e25 (a
-    float32 filter of degree 24 overflowed without it).
-    """
+    """``T_m(M) x`` :math:`(B N, p)`, ``M = (L − cI)/e`` mapping ``[cut, upper]`` to ``[−1, 1]``:
+    one sparse ``addmm`` per degree, both iterates rescaled before they could overflow float32."""
     b, n = lap.shape
     mat = lap.matrix
     e = (upper - cut) / 2
@@ -140,7 +119,6 @@ def _chebyshev_filter(
     growth = 2.0 * max(float((c / e).abs().max()), 1.0) + 1.0
     every = max(1, int(math.log(_MAX_GROWTH) / math.log(growth)))
     for j in range(2, degree + 1):
-        # from the third degree on, y_{j-1}'s buffer is ours: overwrite it (no copy, no allocation)
         if j == 2:
             y_prev, y = y, torch.addmm(y_prev, m, y, beta=-1.0, alpha=2.0)
         else:
@@ -160,10 +138,8 @@ _LOCK_BELOW = 0.12
 
 
 def _cholesky_qr(y: Tensor) -> Tensor | None:
-    """An orthonormal basis of ``span(y)`` :math:`(B, N, p)` by Cholesky QR, or None if the
-    (Jacobi-scaled) Gram matrix is numerically singular. Orthonormal to ~eps·cond(yᵀy): enough
-    to steer the next filter, not for Ritz vectors. ``Q = y D R^{-T}`` (an inverted ``p x p``
-    factor and one GEMM, faster than an ``N x p`` triangular solve)."""
+    """An orthonormal basis of ``span(y)`` :math:`(B, N, p)` by Cholesky QR (to ~eps·cond: enough to
+    steer the next filter), or None if the scaled Gram matrix is singular."""
     scale, scaled = _scaled_gram(y)
     chol, info = torch.linalg.cholesky_ex(scaled)
     if bool((info != 0).any()):
@@ -180,8 +156,7 @@ def _start_block(b: int, n: int, p: int, dtype: torch.dtype, seed: int) -> Tenso
     return torch.randn(b, n, p, generator=gen, dtype=dtype)
 
 
-# a CPU solve whose filter block holds at least this many bytes per item first reorders the
-# nodes (reverse Cuthill-McKee, :func:`_locality_order`); below it the block stays in cache anyway
+# from this block size per item a CPU solve reorders the nodes first (:func:`_locality_order`)
 _REORDER_MIN_BYTES = 256 * 1024
 
 
@@ -191,15 +166,9 @@ def _block_width(lap: GraphLaplacian, k_e: int) -> int:
 
 
 def _locality_order(lap: GraphLaplacian) -> tuple[GraphLaplacian, Tensor]:
-    """``L`` with every item's nodes in reverse Cuthill-McKee order, and that order :math:`(B, N)`.
-
-    Row ``i`` of item ``b`` of the returned operator is row ``order[b, i]`` of ``lap`` (``P L Pᵀ``,
-    the same spectrum; eigenvectors map back by ``u[order] = u'``). In the matcher's order a
-    node's neighbours lie anywhere in ``[0, N)``, so every filter degree gathers the ``N x p``
-    block from all over it; in RCM order they lie close, and the block's rows come from cache
-    (docs/speed.md). scipy's ``reverse_cuthill_mckee`` orders the block-diagonal matrix, a
-    stable sort by item keeps each item in its block; columns are relabelled, not re-sorted.
-    """
+    """``P L Pᵀ`` with every item's nodes in reverse Cuthill-McKee order (scipy), and the order
+    :math:`(B, N)` (``u[order] = u'``): neighbours lie close, so the filter's block rows come from
+    cache."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
@@ -241,9 +210,8 @@ def eigs_chebyshev(
     seed: int,
     filter_dtype: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """:func:`_subspace_iteration` from the seeded start block, on CPU in a locality order of the
-    nodes where the block is large (:func:`_locality_order`; the start block's rows are reordered
-    alike, so both orders run the same iteration up to rounding)."""
+    """``k_e`` smallest eigenpairs by :func:`_subspace_iteration` from a seeded block (on a large
+    CPU block in :func:`_locality_order`, the same iteration up to rounding)."""
     b, n = lap.shape
     fd = filter_dtype or lap.diag.dtype
     p = _block_width(lap, k_e)
@@ -269,21 +237,10 @@ def _subspace_iteration(
     upper: Tensor,
     gersh: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    """Chebyshev-filtered subspace iteration with locking of converged pairs.
-
-    ``start``: the random block :math:`(B, N, p)` in the filter's dtype; ``upper``, ``gersh``
-    :math:`(B,)`: the Lanczos estimate and the Gershgorin bound of ``λ_max``.
-
-    Every round filters the active block, projects out the locked eigenvectors and runs
-    Rayleigh-Ritz on the rest; a column is locked (no longer filtered) when in every item it is
-    one of the ``k_e`` wanted pairs with a residual below ``_LOCK_BELOW`` times the tolerance.
-    The first round filters the random block twice (a Cholesky QR in between) at a cut of
-    ``max(0.1, 1.5 p / n) λ_max``; where that cut follows the block's width it ends in a Cholesky
-    QR instead of a Rayleigh-Ritz step and the next filter keeps the cut. Why each step:
-    docs/speed.md ("LMF at N = 2000").
-    """
-    # the filter only points the block at the wanted subspace, so it may run in float32;
-    # Rayleigh-Ritz and the residuals stay in lap's dtype
+    """Chebyshev-filtered subspace iteration from ``start`` :math:`(B, N, p)` with locking of
+    converged pairs; ``upper``, ``gersh``: the Lanczos and Gershgorin bounds of ``λ_max``. Each
+    step's reason: docs/speed.md ("LMF at N = 2000")."""
+    # the filter may run in float32 (it only steers the block); Rayleigh-Ritz stays in lap's dtype
     b, n = lap.shape
     dtype, dev = lap.diag.dtype, lap.diag.device
     fd = start.dtype
@@ -296,8 +253,7 @@ def _subspace_iteration(
     width_cut = _FIRST_CUT_PER_COLUMN * p / rows_per_item
     cut = upper * width_cut.clamp(_FIRST_CUT, _FIRST_CUT_MAX)
     iters = max(1, max_iter)
-    # a cut that follows the block's width is already near λ_p: a Cholesky QR stands in for
-    # the first Rayleigh-Ritz step; a cut set by the floor lies far above λ_p
+    # a cut that follows the block's width is near λ_p: a Cholesky QR replaces the first Ritz step
     keep_cut = iters > 1 and bool((width_cut >= _FIRST_CUT).all())
     # the locked pairs (eigenvectors, eigenvalues); x, theta: the active block
     x_l = torch.zeros(b, n, 0, dtype=dtype, device=dev)
@@ -306,8 +262,7 @@ def _subspace_iteration(
         pa = x.shape[-1]
         y = _chebyshev_filter(lap, rows, x.to(fd).reshape(b * n, pa), degree, cut, upper)
         if it == 0:
-            # from a random block, a second pass of the first filter, re-orthonormalised in
-            # between (the polynomial's growth would squeeze the block's low end together)
+            # a second pass of the first filter, re-orthonormalised in between
             q = _cholesky_qr(y.reshape(b, n, pa).to(dtype))
             if q is not None:
                 y = _chebyshev_filter(lap, rows, q.to(fd).reshape(b * n, pa), degree, cut, upper)
@@ -319,13 +274,11 @@ def _subspace_iteration(
         if x_l.shape[-1]:
             # the filter amplifies what is left of the locked (lowest) directions most: remove it
             y = y - x_l @ (x_l.transpose(1, 2) @ y)
-        # a filtered random block is never converged (relative residuals ~1e-3): the first
-        # round's residuals are not computed unless it is the only one
+        # a filtered random block is never converged: no residuals in the first round
         check = it > 0 or iters == 1
         theta, basis, lbasis, v = _ritz_coefficients(lap, y)
         if bool((theta[:, -1] > upper).any()):
-            # the Lanczos estimate was below λ_max (a start vector nearly orthogonal to its
-            # eigenvector): fall back to the safe Gershgorin bound
+            # the Lanczos estimate was below λ_max: the safe Gershgorin bound instead
             upper = torch.where(theta[:, -1] > upper, gersh, upper)
         cut = torch.minimum(theta[:, -1], upper * 0.99)  # the next filter's, if there is one
         if not check:
@@ -334,9 +287,7 @@ def _subspace_iteration(
         # rank of every active pair among all pairs, locked ones included (both are sorted)
         rank = torch.arange(pa, device=dev) + (theta_l.unsqueeze(1) < theta.unsqueeze(2)).sum(2)
         wanted = rank < k_e
-        # the wanted pairs are the first columns of every item (θ ascending): only their Ritz
-        # vectors and residuals are formed first, the others only if there is a next round
-        # (and their residuals never: they are not locked)
+        # the wanted pairs are the first columns (θ ascending): only their residuals are formed
         kw = max(1, int(wanted.sum(1).max()))
         wanted = wanted[:, :kw]
         x = basis @ v[..., :kw]
@@ -354,8 +305,7 @@ def _subspace_iteration(
             theta = theta[:, :kw]
             break
         x = torch.cat([x, basis @ v[..., kw:]], 2)
-        # lock the wanted pairs at the filter's precision floor in every item; pairs only just
-        # below the tolerance keep improving, as without locking (only the first kw can be wanted)
+        # lock the wanted pairs at the filter's precision floor in every item
         lock = torch.zeros(pa, dtype=torch.bool, device=dev)
         lock[:kw] = (wanted & (rel <= _LOCK_BELOW)).all(0)
         n_lock = int(lock.sum())

@@ -1,9 +1,5 @@
-"""The smallest eigenpairs of a batch of sparse graph Laplacians: :func:`laplacian_eigenpairs`.
-
-Three solvers behind one call: the batched Chebyshev-filtered subspace iteration of
-:mod:`~lmc_kornia.graph.chebyshev` (linear in N; large graphs), a dense ``torch.linalg.eigh``
-(small graphs, where it is faster) and ``scipy.sparse.linalg.eigsh`` (``method="scipy"``, the
-reference's way, for comparison). Measurements: docs/speed.md.
+"""The smallest eigenpairs of a batch of sparse graph Laplacians (:func:`laplacian_eigenpairs`):
+Chebyshev subspace iteration for large graphs, dense ``eigh`` for small ones, or scipy's ``eigsh``.
 """
 
 from __future__ import annotations
@@ -54,25 +50,15 @@ def laplacian_eigenpairs(
 ) -> tuple[Tensor, Tensor]:
     """The ``k_e`` smallest eigenpairs of each Laplacian of a batch.
 
-    Items with fewer than ``k_e`` real rows get as many pairs as they have rows; the
-    missing columns are zero vectors with eigenvalue 0, so they add nothing to
-    ``U g(λ) Uᵀ``. Padding rows of every eigenvector are 0.
+    Items with fewer than ``k_e`` rows get zero columns beyond their pairs; padding rows are 0.
 
     Args:
         lap: the batch of Laplacians (:func:`graph_laplacian`).
         k_e: number of eigenpairs.
-        method: ``"chebyshev"`` (batched subspace iteration, linear in N), ``"dense"``
-            (``eigh``), ``"scipy"`` (``eigsh(which='SA')`` per item, the reference's way) or
-            ``"auto"``: dense for items with at most ``dense_below`` real rows, else Chebyshev.
-        dense_below: None picks it by the batch: the dense path solves item by item (cost
-            ``~B n³``), the Chebyshev path all items at once, so the crossover falls with the
-            batch size: 350 for one item, 200 for more (measured: docs/speed.md).
-        tol: residual ``‖Lu − λu‖ <= tol·λ_max`` for every kept pair (Chebyshev only).
-        max_iter, degree: filter + Rayleigh-Ritz rounds (at least 1) and polynomial degree of the
-            Chebyshev filter.
-        filter_dtype: dtype of the filter's sparse products (float32: twice as fast; the
-            Rayleigh-Ritz steps and the residual test stay in ``lap``'s dtype). None: ``lap``'s.
-        seed: seed of the random start block, so results are deterministic.
+        method: ``"chebyshev"``, ``"dense"`` (``eigh``), ``"scipy"`` (``eigsh``, the reference's) or
+            ``"auto"``: dense up to ``dense_below`` rows (None: 350 for one item, 200 for more).
+        tol: ``‖Lu − λu‖ <= tol·λ_max`` for every pair; max_iter, degree: the Chebyshev rounds.
+        filter_dtype: of the filter's products (None: ``lap``'s); seed: of the start block.
 
     Returns:
         ``eigvals`` :math:`(B, k_e)` ascending and ``eigvecs`` :math:`(B, N, k_e)`.
@@ -150,19 +136,11 @@ def laplacian_eigs(
 ) -> tuple[Tensor, Tensor]:
     """The ``k_e`` smallest eigenpairs of the LMCNet graph Laplacian, on the fly.
 
-    Builds the graph of :func:`graph_laplacian` and solves in float64 on ``xs``'s device
-    (no gradient flows through the eigendecomposition, as in the reference).
-
-    Args:
-        xs: :math:`(B, N, 4)` correspondences ``(x0, y0, x1, y1)``, normalised coordinates.
-        k_e: number of eigenpairs (32 in the network, 128 for LMF in the paper).
-        knn, sigma, min_weight, laplacian: the graph (see :func:`graph_laplacian`).
-        mask: :math:`(B, N)` real rows of a padded batch.
-        method: see :func:`laplacian_eigenpairs`.
+    :func:`graph_laplacian` then :func:`laplacian_eigenpairs` in float64, no gradient. ``xs``
+    :math:`(B, N, 4)`, ``mask`` :math:`(B, N)`; ``k_e``: 32 in the network, 128 for LMF.
 
     Returns:
-        ``eigvals`` :math:`(B, k_e)` and ``eigvecs`` :math:`(B, N, k_e)` in ``xs.dtype``; an
-        item with ``n < k_e`` real rows has zero columns beyond its ``n`` pairs.
+        ``eigvals`` :math:`(B, k_e)` and ``eigvecs`` :math:`(B, N, k_e)` in ``xs.dtype``.
 
     Example:
         >>> xs = torch.rand(2, 500, 4)

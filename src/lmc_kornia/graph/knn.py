@@ -1,9 +1,5 @@
-"""k nearest neighbours of correspondences in their 4-D space (step 1 of the LMCNet graph).
-
-The CPU path queries a k-d tree item by item (pykdtree's OpenMP tree where installed, the ``fast``
-extra, else scipy's ``cKDTree``), the GPU path a chunked exact ``cdist`` + ``topk``: the same
-neighbours (ties aside). Padding rows are never neighbours.
-"""
+"""k nearest neighbours of correspondences in 4-D: a k-d tree on the CPU (pykdtree, else scipy), a
+chunked exact ``cdist`` + ``topk`` elsewhere; the same neighbours, ties aside."""
 
 from __future__ import annotations
 
@@ -20,8 +16,7 @@ from lmc_kornia.checks import check_mask, masked_fill_rows
 
 _CDIST_CHUNK_ELEMS = 1 << 24
 _KDTREE_MIN_N = 256
-# one thread: torch's OpenMP workers spin-wait for a while after each op, and a second kd-tree
-# thread competing with them on a 2-core machine made the query slower, not faster
+# one thread: a second one competes with torch's spinning OpenMP workers
 _KDTREE_WORKERS = 1
 #: the CPU kNN's k-d tree: "pykdtree" when it is installed (the ``fast`` extra), else "scipy"
 KNN_BACKEND = "pykdtree" if importlib.util.find_spec("pykdtree") is not None else "scipy"
@@ -31,14 +26,11 @@ def knn_graph(xs: Tensor, knn: int = 8, mask: Tensor | None = None) -> tuple[Ten
     """k nearest neighbours of every correspondence in the 4-D space, the node itself included.
 
     Args:
-        xs: correspondences :math:`(B, N, D)`, usually ``(x0, y0, x1, y1)``.
-        knn: neighbours besides the node itself; ``min(knn + 1, N)`` are returned.
-        mask: :math:`(B, N)` bool, true for real rows; padding is never a neighbour.
+        xs: :math:`(B, N, D)`; knn: neighbours besides the node (``min(knn + 1, N)`` returned).
+        mask: :math:`(B, N)` real rows; padding is never a neighbour.
 
     Returns:
-        ``(idx, dist2, valid)``: neighbour indices :math:`(B, N, k)` (int64), squared
-        distances :math:`(B, N, k)` and a bool :math:`(B, N, k)` that is false for slots of
-        items with fewer than ``k`` real rows and for padding rows.
+        ``(idx, dist2, valid)`` :math:`(B, N, k)`; ``valid`` false for missing slots and padding.
 
     Example:
         >>> idx, dist2, valid = knn_graph(torch.rand(2, 100, 4), knn=8)
@@ -79,11 +71,7 @@ def knn_graph(xs: Tensor, knn: int = 8, mask: Tensor | None = None) -> tuple[Ten
 
 
 def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact kNN on the CPU with a k-d tree (:data:`KNN_BACKEND`; float64 distances), item by item.
-
-    For N in the thousands it is several times faster than the brute-force ``cdist`` + ``topk``
-    that the CUDA path uses, and returns the same neighbours (ties aside).
-    """
+    """Exact kNN on the CPU with a k-d tree (:data:`KNN_BACKEND`), item by item."""
     b, n, _ = x.shape
     idx = torch.arange(n)[None, :, None].expand(b, n, k).clone()
     dist2 = torch.zeros(b, n, k, dtype=torch.float64)
@@ -106,13 +94,8 @@ def _knn_kdtree(x: Tensor, m: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
 
 @functools.cache
 def _pykdtree() -> Any:
-    """pykdtree's ``KDTree``, its OpenMP runtime loaded with ``OMP_WAIT_POLICY=PASSIVE``.
-
-    pykdtree ships its own libgomp, which reads the variable once, when it is loaded: passive,
-    its threads sleep after a query instead of spinning on the cores torch's next op needs
-    (spinning, they made the network after the kNN 5 % slower). A policy the user has set is
-    kept. torch's own OpenMP runtime, loaded before, is not affected.
-    """
+    """pykdtree's ``KDTree``, its own libgomp loaded with ``OMP_WAIT_POLICY=PASSIVE`` (unless the user
+    set one), so that its threads sleep instead of spinning on torch's cores."""
     saved = os.environ.get("OMP_WAIT_POLICY")
     if saved is None:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -125,12 +108,8 @@ def _pykdtree() -> Any:
 
 
 def _kdtree_query(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest points of every point of ``pts`` :math:`(n, D)`, itself included.
-
-    Returns distances (float64) and indices (int64), :math:`(n, k)`, nearest first. With the
-    optional ``pykdtree`` (``pip install lmc_kornia[fast]``) the query runs on OpenMP threads,
-    faster than scipy's ``cKDTree`` (docs/speed.md, "Kernels"), with the same neighbours.
-    """
+    """Distances and indices :math:`(n, k)` of the ``k`` nearest points of each of ``pts`` :math:`(n, D)`,
+    itself first (pykdtree with the ``fast`` extra, else scipy)."""
     if KNN_BACKEND == "pykdtree":
         d, j = _pykdtree()(pts).query(pts, k=k)
     else:

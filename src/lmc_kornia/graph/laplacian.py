@@ -1,9 +1,5 @@
-"""The LMCNet graph Laplacian of a batch of correspondences (steps 2-5 of :mod:`lmc_kornia.graph`).
-
-Built directly as one block-diagonal CSR matrix with its diagonal stored and int32 indices
-(sorted unique keys instead of a COO coalesce): the form the eigensolver's sparse products and
-the conjugate-gradient solve use.
-"""
+"""The LMCNet graph Laplacian of a batch, as one block-diagonal CSR matrix (int32 indices, the
+diagonal stored): the form the eigensolver and the conjugate-gradient solve use."""
 
 from __future__ import annotations
 
@@ -22,18 +18,13 @@ LaplacianKind = Literal["reference", "normalized"]
 
 
 def solver_dtype(device: torch.device | str) -> torch.dtype:
-    """The dtype of the graph operator and the eigen-solve on ``device``: float64, but float32 on
-    Apple GPUs (MPS has no float64; the Chebyshev filter runs in float32 anyway, and Rayleigh-Ritz
-    in float32 converges to the float32 floor of the residual test)."""
+    """The eigen-solve's dtype on ``device``: float64, float32 on MPS (no float64 there)."""
     return torch.float32 if torch.device(device).type == "mps" else torch.float64
 
 
 def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
-    """A square CSR matrix, without torch's 'CSR support is in beta' warning on every call.
-
-    Indices are stored as int32 when they fit: MKL and cuSPARSE take int32 indices, so int64
-    ones are converted on every sparse product (a third of the filter's time on CPU).
-    """
+    """A square CSR matrix with int32 indices where they fit (what MKL and cuSPARSE take), without
+    torch's beta warning."""
     if values.numel() < 2**31 - 1 and size < 2**31 - 1:
         crow, col = crow.to(torch.int32), col.to(torch.int32)
     with warnings.catch_warnings():
@@ -42,14 +33,8 @@ def _csr(crow: Tensor, col: Tensor, values: Tensor, size: int) -> Tensor:
 
 
 def _sorted_unique(keys: Tensor) -> tuple[Tensor, Tensor]:
-    """``torch.unique(keys, sorted=True, return_inverse=True)`` of non-negative int64 keys.
-
-    On the CPU by one numpy sort of the keys packed with their positions (``key << b | i``):
-    numpy's SIMD sort of int64 is faster than ``torch.sort`` (docs/speed.md, "Kernels"), and the
-    unique keys and the inverse
-    follow in linear passes. ``torch.unique`` elsewhere, and where the packed keys would not fit
-    in 63 bits.
-    """
+    """``torch.unique(keys, sorted=True, return_inverse=True)`` of non-negative int64 keys, on the
+    CPU by one numpy sort of ``key << b | position`` (faster than ``torch.sort``)."""
     n = keys.numel()
     bits = max(1, (n - 1).bit_length())
     if keys.device.type != "cpu" or n == 0 or int(keys.max()) >= 1 << (63 - bits):
@@ -69,10 +54,8 @@ class GraphLaplacian:
     """A batch of sparse graph Laplacians ``L = diag(r) − Â`` (block-diagonal storage).
 
     Attributes:
-        matrix: ``L`` of all items as one sparse CSR matrix :math:`(B N, B N)`, block-diagonal,
-            with its diagonal stored (one entry per row, zero on padding rows) and sorted columns.
-        diag: :math:`(B, N)` diagonal ``r``: ``Â1`` for the reference form, 1 for ``I − Â``
-            (0 on padding rows, which are therefore inert).
+        matrix: ``L`` as one block-diagonal CSR matrix :math:`(B N, B N)`, diagonal stored.
+        diag: :math:`(B, N)` ``r``: ``Â1`` (reference) or 1 (``I − Â``); 0 on padding rows.
         mask: :math:`(B, N)` real rows.
         knn_idx, knn_valid: the kNN graph it was built from, :math:`(B, N, k)`.
     """
@@ -130,10 +113,7 @@ class GraphLaplacian:
         return block if len(rows) == n else block[rows][:, rows].tocsr()
 
     def upper_bound(self, rows: Tensor | None = None) -> Tensor:
-        """Gershgorin bound on the largest eigenvalue of each item, :math:`(B,)`.
-
-        ``rows``: :meth:`rows` when the caller has it already.
-        """
+        """Gershgorin bound on each item's largest eigenvalue, :math:`(B,)`."""
         b, n = self.shape
         radius = torch.zeros(b * n, dtype=self.diag.dtype, device=self.diag.device)
         radius.index_add_(0, self.rows() if rows is None else rows, self.matrix.values().abs())
@@ -153,13 +133,10 @@ def graph_laplacian(
 
     Args:
         xs: :math:`(B, N, 4)` correspondences.
-        knn: neighbours per node besides itself (8 in the paper).
-        sigma: Gaussian width of ``w = exp(−d²/σ²)``.
-        min_weight: lower clamp of the kNN weights (``min_connect`` of the reference).
-        mask: :math:`(B, N)` real rows; padding rows get no edges and a zero row in ``L``.
-        laplacian: ``"reference"`` for ``diag(Â1) − Â`` (the authors'), ``"normalized"``
-            for ``I − Â``.
-        dtype: dtype of the operator (defaults to ``xs.dtype``).
+        knn, sigma, min_weight: neighbours besides the node, ``w = exp(−d²/σ²)``, its lower clamp.
+        mask: :math:`(B, N)` real rows (padding rows get no edges).
+        laplacian: ``"reference"`` (``diag(Â1) − Â``, the authors') or ``"normalized"`` (``I − Â``).
+        dtype: of the operator (default ``xs.dtype``).
 
     Returns:
         A :class:`GraphLaplacian`; no gradient flows through it.
@@ -184,9 +161,7 @@ def graph_laplacian(
     rows = torch.arange(bn, device=dev).repeat_interleave(k)
     cols = (idx + (torch.arange(b, device=dev) * n)[:, None, None]).reshape(-1)
     vals = 0.5 * w.reshape(-1)
-    # A = (W + Wᵀ)/2 plus one (zero) diagonal entry per row, merged by their keys row·BN + col:
-    # sorted unique keys are CSR order, duplicates (mutual neighbours) are summed. The zero
-    # weights (self loops, and empty slots, which point at the node itself) land on the diagonal.
+    # A = (W + Wᵀ)/2 plus a zero diagonal, merged by keys row·BN + col (sorted: CSR order)
     diag_ids = torch.arange(bn, device=dev)
     keys = torch.cat([rows * bn + cols, cols * bn + rows, diag_ids * (bn + 1)])
     ukeys, inverse = _sorted_unique(keys)

@@ -13,10 +13,7 @@ from lmc_kornia.graph.laplacian import GraphLaplacian
 
 
 def filter_gain(eigvals: Tensor, eta: Tensor | float) -> Tensor:
-    """The gain ``1 / (1 + ηλ)`` of Proposition 1 per eigenvalue: eigvals :math:`(B, k)` → :math:`(B, k)`.
-
-    ``eta``: a float, a 0-d tensor (a CR-Layer's learnable η) or :math:`(B,)` (one per item).
-    """
+    """The gain ``1 / (1 + ηλ)`` of Proposition 1 :math:`(B, k)`; ``eta`` a float, 0-d or :math:`(B,)`."""
     eta_t = torch.as_tensor(eta, dtype=eigvals.dtype, device=eigvals.device)
     if eta_t.dim() == 1 and eta_t.numel() > 1 and eta_t.numel() == eigvals.shape[0]:  # no guard on B
         eta_t = eta_t[:, None]
@@ -24,17 +21,8 @@ def filter_gain(eigvals: Tensor, eta: Tensor | float) -> Tensor:
 
 
 def spectral_smooth(f: Tensor, eigvals: Tensor, eigvecs: Tensor, eta: Tensor | float) -> Tensor:
-    """Smooth a field on the graph with the truncated closed form of Proposition 1.
-
-    ``s = U diag(1 / (1 + ηλ)) Uᵀ f`` (Eq. 4 / Prop. 1 with the ``k_e`` smallest pairs).
-
-    Args:
-        f: :math:`(B, N, C)` field (motions, or learned features in a CR-Layer).
-        eigvals: :math:`(B, k)`; eigvecs: :math:`(B, N, k)`.
-        eta: smoothness weight, a float, a 0-d tensor (learnable in a CR-Layer) or :math:`(B,)`.
-
-    Returns:
-        :math:`(B, N, C)`, differentiable in ``f`` and ``eta``.
+    """``s = U diag(1 / (1 + ηλ)) Uᵀ f`` (Proposition 1, truncated) of ``f`` :math:`(B, N, C)` with
+    eigenpairs :math:`(B, k)`, :math:`(B, N, k)`; differentiable in ``f`` and ``eta``.
 
     Example:
         >>> from lmc_kornia.graph import laplacian_eigs
@@ -118,18 +106,8 @@ def _cg(lap: GraphLaplacian, f: Tensor, eta: Tensor, tol: float, max_iter: int) 
 def solve_smooth(
     f: Tensor, lap: GraphLaplacian, eta: Tensor | float, tol: float = 1e-8, max_iter: int = 500
 ) -> Tensor:
-    """Exact smoothing ``s = (I + ηL)^{-1} f`` by batched conjugate gradients (ours, not the paper's).
-
-    The untruncated Proposition 1: equal to :func:`spectral_smooth` with all N eigenpairs.
-    Differentiable in ``f`` and ``eta`` by implicit differentiation (one more CG solve).
-
-    Args:
-        f: :math:`(B, N, C)`; lap: :class:`GraphLaplacian` of the same batch;
-        eta: float, 0-d tensor or :math:`(B,)`, must be >= 0 (keeps ``I + ηL`` SPD).
-
-    Returns:
-        :math:`(B, N, C)`, zero on padding rows.
-    """
+    """``s = (I + ηL)^{-1} f`` :math:`(B, N, C)` by batched conjugate gradients (Proposition 1 with all
+    N pairs; ours), differentiable by one more solve; ``eta >= 0``; padding rows 0."""
     if f.dim() != 3 or tuple(f.shape[:2]) != lap.shape:
         raise ValueError(f"f must have shape {lap.shape} + (C,), got {tuple(f.shape)}")
     eta_t = torch.as_tensor(eta, dtype=f.dtype, device=f.device)

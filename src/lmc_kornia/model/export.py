@@ -1,12 +1,5 @@
-"""Exporting LMCNet: ``torch.export`` and ONNX with the kNN graph and the eigenpairs as inputs.
-
-The kNN query (a k-d tree on the CPU) and the eigen-solve (an iterative solver with convergence
-tests) are not tensor programs an exporter can trace; the network itself is. So the exported
-program is :meth:`~lmc_kornia.LMCNet.forward_graph` wrapped in :class:`GraphInputNet`: inputs
-``xs`` :math:`(B, N, 4)`, ``knn_idx`` :math:`(B, N, k)`, ``eigvals`` :math:`(B, k_e)`, ``eigvecs``
-:math:`(B, N, k_e)` (and the LMCNet-F features), output the logits :math:`(B, N)`;
-:func:`graph_inputs` computes the three graph tensors with the package, as
-:meth:`~lmc_kornia.LMCNet.forward` does. ``B`` and ``N`` are dynamic.
+"""Exporting LMCNet: ``torch.export`` and ONNX of :meth:`~lmc_kornia.LMCNet.forward_graph`, with the kNN
+graph and the eigenpairs (which no exporter traces) as inputs from :func:`graph_inputs`; dynamic B, N.
 
 Example::
 

@@ -1,14 +1,7 @@
-"""Layers of LMCNet (Sections 3.3-3.4 of the paper) on ``(B, C, N)`` feature tensors.
+"""Layers of LMCNet (Sections 3.3-3.4) on ``(B, C, N)``: ContextNorm blocks, the LC-Layer (Eq. 7),
+the CR-Layer (Eq. 6) and OANet's clustering, with the authors' norms, epsilons and order.
 
-Every layer acts per correspondence (a 1x1 convolution is a ``Conv1d(kernel_size=1)``)
-or pools over the N correspondences of one item. All of them take a ``(B, N)`` bool
-``mask`` of real rows, so padded batches give every item exactly what it gets alone:
-instance norm and the clustering softmax pool over real rows only, batch norm statistics
-count real rows only, padding rows are never neighbours and are zeroed on output.
-
-Which norm, epsilon and order each block uses follows the authors' implementation (see
-``shared/reference/official_lmcnet/README.md``): ContextNorm (Yi et al. 2018) blocks,
-the LC-Layer (Eq. 7), the CR-Layer (Eq. 6) and OANet's order-aware clustering.
+Every layer takes a ``(B, N)`` ``mask`` of real rows: a padded item gets what it gets alone.
 """
 
 from __future__ import annotations
@@ -34,21 +27,14 @@ def _zero_pad(x: Tensor, mask: Tensor | None) -> Tensor:
 
 
 def _add_residual(y: Tensor, x: Tensor) -> Tensor:
-    """``y + x`` written into ``y``, a fresh output of a GEMM/mul whose backward does not need it.
-
-    Saves one (B, d, N) allocation per residual: on CPU most of a forward's system time is the
-    page faults of freshly allocated buffers, so fewer temporaries is measurably faster.
-    """
+    """``y + x`` written into ``y`` (a fresh output whose backward does not need it): one
+    allocation less per residual."""
     return y.add_(x)
 
 
 class NormActConv(nn.Module):
-    """``[IN] → BN → ReLU → Conv1x1``, the unit every block of the reference is made of.
-
-    ``bias_cancels``: the consumer of the output removes each channel's constant over N (the
-    next unit's instance norm, a softmax over N), so the convolution's bias is left out
-    (:class:`~lmc_kornia.model.ops.Conv1x1`).
-    """
+    """``[IN] → BN → ReLU → Conv1x1``, the reference's unit; ``bias_cancels``: the consumer removes
+    each channel's constant over N, so the bias is skipped."""
 
     def __init__(self, c_in: int, c_out: int, in_eps: float | None, bias_cancels: bool = False) -> None:
         super().__init__()
@@ -71,14 +57,8 @@ class NormActConv(nn.Module):
 
 
 class ContextNorm(nn.Module):
-    """ContextNorm block (``PointCN``): ``x + Unit(Unit(x))`` with ``Unit = IN → BN → ReLU → Conv``.
-
-    Args:
-        channels: d; in_eps: instance-norm epsilon (1e-3 in a ContextNorm block, 1e-5 in the
-            filter of a CR-Layer).
-
-    Shape: :math:`(B, d, N) → (B, d, N)`.
-    """
+    """ContextNorm block: ``x + Unit(Unit(x))`` :math:`(B, d, N) → (B, d, N)`; ``in_eps``: 1e-3, or
+    1e-5 in a CR-Layer's filter."""
 
     def __init__(self, channels: int = 128, in_eps: float = 1e-3, residual: bool = True) -> None:
         super().__init__()
@@ -93,26 +73,14 @@ class ContextNorm(nn.Module):
 
 
 class LCLayer(nn.Module):
-    """Local Consensus layer (Eq. 7): max over the k neighbours of an MLP of ``f_i − f_j``.
-
-    ``Conv(d→8)`` bottleneck, ``Conv(8→8) → BN → ReLU → Conv(8→8)`` on every difference,
-    max over the neighbours (the node itself included), ``Conv(8→d)``.
-
-    Computed without forming the ``(B, 8, N, k)`` differences of the bottleneck features: the
-    bottleneck and the first 8→8 conv are linear, so ``W_in(f_i − f_j) = g_i − g_j`` with
-    ``g = W_in W_down x`` (the biases cancel in the difference), and in eval mode the batch
-    norm's affine map is folded into that product too. Only ``g`` (8 channels) is gathered.
-
-    Shape: :math:`(B, d, N)` with neighbours :math:`(B, N, k)` → :math:`(B, d, N)`. Slots with
-    ``knn_valid`` false are left out of the max and of the batch-norm statistics.
-    """
+    """Local Consensus layer (Eq. 7): ``Conv(8→d)(max_j MLP(f_i − f_j))`` over the neighbours
+    :math:`(B, N, k)`, :math:`(B, d, N) → (B, d, N)`. The linear head is applied before the
+    difference (``g_i − g_j``, ``g = W_in W_down x``), so only 8 channels are gathered."""
 
     def __init__(self, channels: int = 128, bottleneck: int = 8) -> None:
         super().__init__()
         self.down = Conv1x1(channels, bottleneck)
-        # the bottleneck's bias cancels in every difference f_i - f_j: its gradient is exactly 0.
-        # Frozen (kept in the state dict, the authors' layout), so that DDP does not count it as
-        # a parameter the loss failed to reach
+        # its bias cancels in f_i - f_j: frozen, so DDP does not wait for its gradient
         assert self.down.bias is not None
         self.down.bias.requires_grad_(False)
         self.mlp_in = nn.Conv2d(bottleneck, bottleneck, 1)
@@ -123,12 +91,7 @@ class LCLayer(nn.Module):
     def forward(
         self, x: Tensor, knn_idx: Tensor, knn_valid: Tensor | None, mask: Tensor | None = None
     ) -> Tensor:
-        """``knn_valid`` None: every neighbour slot is real (no padding, N > k).
-
-        Under autocast the neighbour differences and their MLP run in float32 (differences of
-        nearly equal bfloat16 values would keep little of them; 8 channels, cheap), the 8 → d
-        output projection in the autocast dtype.
-        """
+        """``knn_valid`` None: every slot is real. The differences run in float32 under autocast."""
         with full_precision(x.device):
             h = self._local(widen(x), knn_idx, knn_valid)
         return _zero_pad(self.up(h), mask)
@@ -164,10 +127,7 @@ class LCLayer(nn.Module):
 
 
 class Smoother:
-    """What a CR-Layer smooths with: truncated eigenpairs (``"eig"``) or the exact solve (``"solve"``).
-
-    Built once per forward pass and shared by every CR-Layer.
-    """
+    """What every CR-Layer of a forward smooths with: eigenpairs (``"eig"``) or the exact solve."""
 
     def __init__(
         self,
@@ -191,8 +151,7 @@ class Smoother:
             return (coef * g.unsqueeze(1)) @ self.eigvecs.transpose(1, 2)
 
     def residual(self, x: Tensor, eta: Tensor) -> Tensor:
-        """``R(η) x − x`` for features :math:`(B, C, N)` (the input of a CR-Layer's filter), in float32
-        under autocast: ``__call__`` smooths in full precision, the difference is taken of widened values."""
+        """``R(η) x − x`` for features :math:`(B, C, N)`, in float32 under autocast."""
         x = widen(x)
         if self.laplacian is not None:
             return self(x, eta) - x  # the solve saves its output for backward: no in-place here
@@ -200,12 +159,8 @@ class Smoother:
 
 
 class CRLayer(nn.Module):
-    """Coherence Residual layer (Eq. 6): a filter of ``R(η) f − f`` with learnable η.
-
-    The filter is ``IN(1e-5) → BN → ReLU → Conv → IN(1e-5) → BN → ReLU → Conv``.
-
-    Shape: :math:`(B, d, N) → (B, d, N)`; η is a learnable scalar initialised to 10.
-    """
+    """Coherence Residual layer (Eq. 6): two units on ``R(η) f − f``, learnable η (10 at first),
+    :math:`(B, d, N) → (B, d, N)`."""
 
     def __init__(self, channels: int = 128, eta_init: float = ETA_INIT) -> None:
         super().__init__()
@@ -219,11 +174,8 @@ class CRLayer(nn.Module):
 
 
 class OrderAwareFilter(nn.Module):
-    """OANet's order-aware filter on pooled clusters :math:`(B, d, M) → (B, d, M)`.
-
-    ``u = Unit(x)`` (``IN → BN → ReLU → Conv`` over the M clusters), then with clusters as
-    channels ``u += Conv(ReLU(BN(u)))``, then ``Unit(u)``, plus the identity.
-    """
+    """OANet's order-aware filter :math:`(B, d, M) → (B, d, M)`: a unit, a spatial-channel
+    ``Conv(ReLU(BN(u)))`` residual over clusters, a unit, plus the identity."""
 
     def __init__(self, channels: int = 128, clusters: int = 128) -> None:
         super().__init__()
@@ -232,8 +184,7 @@ class OrderAwareFilter(nn.Module):
         self.unit3 = NormActConv(channels, channels, 1e-3)
 
     def forward(self, x: Tensor, items: Tensor | None = None) -> Tensor:
-        """``x`` :math:`(B, d, M)`; ``items`` :math:`(B,)` bool: false for items without real rows,
-        whose (empty) clusters are left out of the batch-norm statistics. None: all items."""
+        """``x`` :math:`(B, d, M)`; ``items`` :math:`(B,)`: false for items without real rows."""
         m_cl = m_ch = None
         if items is not None:
             m_cl = items[:, None].expand(-1, x.shape[2])
@@ -244,13 +195,8 @@ class OrderAwareFilter(nn.Module):
 
 
 class ClusterLayer(nn.Module):
-    """Order-aware clustering (OANet's DiffPool → OAFilter → DiffUnpool), 128 clusters.
-
-    ``S = softmax_N(Unit(f))``, ``P = f Sᵀ``, ``P ← OAFilter(P)``,
-    ``S' = softmax_M(Unit(f))``, output ``P S'``.
-
-    Shape: :math:`(B, d, N) → (B, d, N)`.
-    """
+    """Order-aware clustering :math:`(B, d, N) → (B, d, N)`: ``P = f softmax_N(Unit(f))ᵀ``,
+    ``P ← OAFilter(P)``, output ``P softmax_M(Unit(f))``."""
 
     def __init__(self, channels: int = 128, clusters: int = 128) -> None:
         super().__init__()
@@ -266,9 +212,7 @@ class ClusterLayer(nn.Module):
             items = mask.any(1)
         s = torch.softmax(widen(logits), dim=2)  # float32 under autocast (a sum over N)
         if items is not None and not bool(items.all()):
-            # an item without real rows (a 0-match pair) has a softmax over nothing but -inf,
-            # NaN, which BatchNorm would spread to the whole batch: it pools nothing instead, and
-            # its clusters stay out of the order-aware filter's batch statistics
+            # an item without real rows pools nothing (a softmax over -inf would spread NaN)
             s = torch.where(items[:, None, None], s, torch.zeros((), dtype=s.dtype, device=s.device))
         else:
             items = None
@@ -278,14 +222,8 @@ class ClusterLayer(nn.Module):
 
 
 class LMCBlock(nn.Module):
-    """One LMCBlock (Fig. 3): LC, ContextNorm, CR, clustering, LC, ContextNorm, CR.
-
-    ``f += LC0(f); f = CN0(f); f += CR0(f); f += Cluster(f); f += LC1(f); f = CN1(f);
-    f += CR1(f)``. With ``use_lc=False`` / ``use_cr=False`` (the paper's Table 5 ablations)
-    each LC- or CR-Layer is replaced by a ContextNorm block of similar cost.
-
-    Shape: :math:`(B, d, N) → (B, d, N)`.
-    """
+    """One LMCBlock (Fig. 3) :math:`(B, d, N) → (B, d, N)`: LC, CN, CR, clustering, LC, CN, CR (each
+    residual); ``use_lc``/``use_cr`` False put ContextNorm blocks in their place (Table 5)."""
 
     def __init__(
         self,

@@ -1,10 +1,7 @@
-"""LMCNet: the inlier classifier of Liu et al. (CVPR 2021), Fig. 3, in pure PyTorch.
+"""LMCNet (Liu et al., CVPR 2021, Fig. 3): ``xs`` :math:`(B, N, 4)` → a logit per match :math:`(B, N)`.
 
-``xs`` :math:`(B, N, 4)` (and LMCNet-F features, side information) → one logit per match
-:math:`(B, N)`: the geometry embedding of the coordinates and the LMF residual of Algorithm 1,
-``num_blocks`` :class:`~lmc_kornia.model.layers.LMCBlock`, a ``BN → ReLU → Conv`` predictor.
 Equal to the authors' implementation number for number (:meth:`LMCNet.from_official_checkpoint`),
-plus CPU, padded batches with masks, on-the-fly eigenpairs and the exact-solve variant.
+plus padded batches, on-the-fly eigenpairs, side information and the exact-solve variant.
 """
 
 from __future__ import annotations
@@ -38,8 +35,7 @@ def _cast(f: Tensor | None, dtype: torch.dtype) -> Tensor | None:
 
 def _check_conf(c: dict[str, Any]) -> None:
     """Reject options the network cannot be built or run with, naming the option."""
-    # upper bounds far above any published setting: past them one layer's buffers alone reach
-    # tens of GB at N = 2000 (model.clusters=100000 asked for 40 GB) instead of a clear error
+    # far above any published setting: beyond them one layer's buffers reach tens of GB
     bounds = (
         ("channels", 1, 4096),
         ("clusters", 1, 4096),
@@ -76,20 +72,12 @@ class LMCNet(nn.Module):
     """LMCNet / LMCNet-F inlier classifier.
 
     Args:
-        **conf: overrides of :attr:`default_conf`:
-
-            - ``channels`` (128), ``clusters`` (128), ``num_blocks`` (4);
-            - graph: ``knn`` (8), ``sigma`` (0.1), ``min_weight`` (0.05),
-              ``laplacian`` (``"reference"`` or ``"normalized"``);
-            - smoothing: ``spectral`` (``"eig"``: ``k_e`` truncated eigenpairs, the paper;
-              ``"solve"``: exact conjugate-gradient solve of ``(I + ηL)s = f``), ``k_e`` (32),
-              ``eta0`` (10, the LMF residual fed to the embedding), ``eta_init`` (10, the
-              learnable η of every CR-Layer), ``eig_method`` (see
-              :func:`~lmc_kornia.graph.laplacian_eigenpairs`);
-            - inputs: ``image_feats_dim`` (0, or 134 for LMCNet-F with SIFT),
-              ``geom_feats_dim`` (0, or 2), ``side_info`` (``[]``, or channels of
-              :data:`~lmc_kornia.model.side.SIDE_CHANNELS`: the matcher's per-match evidence);
-            - ablations: ``use_lc``, ``use_cr`` (True): replaced by ContextNorm blocks.
+        **conf: overrides of :attr:`default_conf`: sizes (``channels``, ``clusters``,
+            ``num_blocks``), the graph (``knn``, ``sigma``, ``min_weight``, ``laplacian``),
+            smoothing (``spectral`` ``"eig"`` with ``k_e`` eigenpairs or ``"solve"`` by CG,
+            ``eta0`` of the LMF residual, ``eta_init`` of the CR-Layers, ``eig_method``), inputs
+            (``image_feats_dim`` 134 for LMCNet-F, ``geom_feats_dim``, ``side_info``) and the
+            Table 5 ablations ``use_lc``, ``use_cr``.
 
     Example:
         >>> net = LMCNet().eval()
@@ -146,10 +134,7 @@ class LMCNet(nn.Module):
         return {k: float(v.detach()) for k, v in self.named_parameters() if k.endswith(".eta")}
 
     def graph_inputs(self, xs: Tensor, mask: Tensor | None = None) -> tuple[Tensor | None, Tensor | None]:
-        """Eigenpairs ``(B, k_e)``, ``(B, N, k_e)`` of the graph of ``xs`` with this model's settings.
-
-        Use in data workers to precompute what :meth:`forward` would otherwise compute.
-        """
+        """Eigenpairs ``(B, k_e)``, ``(B, N, k_e)`` of ``xs``'s graph, as :meth:`forward` computes them."""
         c = self.conf
         with torch.no_grad():
             lap = graph_laplacian(
@@ -171,22 +156,14 @@ class LMCNet(nn.Module):
         """Inlier logits of a batch of correspondences.
 
         Args:
-            xs: :math:`(B, N, 4)` ``(x0, y0, x1, y1)`` in normalised coordinates (the
-                relative-pose models: ``K^{-1}``; the dynamic-scene models: image size).
-            image_feats: :math:`(B, N, 134)` LMCNet-F descriptor features (see
-                :func:`lmc_kornia.model.features.sift_correspondence_features`).
-            geom_feats: :math:`(B, N, 2)` LMCNet-F geometric features.
-            eigvals, eigvecs: :math:`(B, k_e)`, :math:`(B, N, k_e)` precomputed eigenpairs
-                (``spectral="eig"``); computed on the fly when None.
-            mask: :math:`(B, N)` bool, true for real rows of a padded batch.
-            side: :math:`(B, N, 2S)` side information, ``S = len(conf["side_info"])``
-                (:func:`~lmc_kornia.model.side.side_tensor` builds it from ``ratio``, ...).
+            xs: :math:`(B, N, 4)` ``(x0, y0, x1, y1)``, normalised (``K^{-1}`` or image size).
+            image_feats, geom_feats: LMCNet-F features :math:`(B, N, 134)`, :math:`(B, N, 2)`.
+            eigvals, eigvecs: precomputed :math:`(B, k_e)`, :math:`(B, N, k_e)`; None: computed.
+            mask: :math:`(B, N)` bool real rows.
+            side: :math:`(B, N, 2S)` (:func:`~lmc_kornia.model.side.side_tensor`).
 
         Returns:
-            :math:`(B, N)` logits; padding rows are 0. The network computes in the dtype of its
-            parameters (float32, or float64 after ``.double()``): inputs of another floating
-            dtype (float64, float16, bfloat16) are cast to it at the start, and the logits come
-            back in it.
+            :math:`(B, N)` logits in the parameters' dtype (inputs are cast to it); padding 0.
         """
         c = self.conf
         check_points(xs)
@@ -229,8 +206,7 @@ class LMCNet(nn.Module):
                 # precomputed eigenpairs: the LC-Layers need only the neighbours, not L
                 knn_idx, _, knn_valid = knn_graph(xs, c["knn"], m)
             else:
-                # float64 for both: eigenpairs need it, and CG on I + ηL (condition <= 1 + 2η·max
-                # deg) then reaches its 1e-8 tolerance in a few dozen steps instead of stalling
+                # float64: the eigenpairs need it, and CG reaches its 1e-8 tolerance
                 lap = graph_laplacian(
                     xs,
                     c["knn"],
@@ -306,22 +282,9 @@ class LMCNet(nn.Module):
         geom_feats: Tensor | None = None,
         side: Tensor | None = None,
     ) -> Tensor:
-        """Logits with the graph given, as pure tensor code: for ``torch.export``, ONNX, ``torch.compile``.
-
-        No input checks, no masks, no host synchronisation and no data-dependent control flow:
-        every row is a real correspondence and every item has more than ``knn`` of them.
-        :func:`lmc_kornia.model.export.graph_inputs` computes ``knn_idx`` and the eigenpairs
-        the way :meth:`forward` does (``spectral="eig"`` models only).
-
-        Args:
-            xs: :math:`(B, N, 4)`; knn_idx: :math:`(B, N, k)` neighbours (the node itself first,
-                :func:`~lmc_kornia.graph.knn_graph`); eigvals :math:`(B, k_e)`, eigvecs
-                :math:`(B, N, k_e)`; image_feats, geom_feats: LMCNet-F inputs; side: the side
-                information :math:`(B, N, 2S)`.
-
-        Returns:
-            :math:`(B, N)` logits, equal to :meth:`forward`'s on the same inputs.
-        """
+        """:meth:`forward`'s logits :math:`(B, N)` with the graph given (``knn_idx`` :math:`(B, N, k)`,
+        the eigenpairs: :func:`lmc_kornia.model.export.graph_inputs`), as pure tensor code without
+        checks, masks or data-dependent control flow, for ``torch.export``, ONNX and ``torch.compile``."""
         k_lc = min(self.conf["knn"], knn_idx.shape[-1])
         smoother = Smoother(eigvals, eigvecs)
         return self._network(xs, (knn_idx[..., :k_lc], None), smoother, None, image_feats, geom_feats, side)
@@ -334,18 +297,11 @@ class LMCNet(nn.Module):
         source: str | None = None,
         **conf: Any,
     ) -> LMCNet:
-        """Load the authors' checkpoint layout (``{'network_state_dict': ..., 'step': ...}``).
-
-        Infers LMCNet or LMCNet-F (and the feature sizes, block count, k_e is kept from
-        ``conf``) from the keys, loads strictly and returns the model in ``eval()`` mode.
-
-        Args:
-            path: a ``model_best.pth``-style file or an already loaded dict.
-            source: the name errors give the checkpoint (default: the path, or ``<dict>``).
-            **conf: further :attr:`default_conf` overrides (e.g. ``k_e``).
+        """The authors' checkpoint (a ``model_best.pth`` path or its dict), LMCNet or LMCNet-F
+        inferred from its keys, loaded strictly, in eval mode; ``**conf``: e.g. ``k_e``.
 
         Raises:
-            ValueError: when the file does not hold the authors' layout or keys do not match.
+            ValueError: not the authors' layout, or keys that do not match (named by ``source``).
         """
         from lmc_kornia.model.official import load_official
 

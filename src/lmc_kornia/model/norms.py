@@ -1,11 +1,8 @@
 """The network's norms: masked instance norm (ContextNorm), batch norm, and the two fused.
 
-Written here rather than taken from ``torch.nn``: torch's instance norm has no mask, the
-training-mode statistics of its batch and instance norms are a slow Welford pass on the CPU,
-masked norms made of autograd elementwise ops doubled a padded training step, and a unit's
-instance norm and batch norm, composed, take two sets of statistics and save an extra tensor
-(:func:`instance_batch_norm` fuses them). Each gives the same numbers as the torch composition it
-replaces (tests compare them, gradcheck in float64); the speed-ups: docs/training.md.
+Written here: torch's instance norm has no mask, its training statistics are a slow Welford pass
+on the CPU, and no torch op fuses IN → BN. Each equals the torch composition it replaces (tests,
+gradcheck in float64); speed-ups: docs/speed.md, "Kernels".
 """
 
 from __future__ import annotations
@@ -18,13 +15,8 @@ from lmc_kornia.model.ops import full_precision, widen
 
 
 class _MaskedInstanceNorm(torch.autograd.Function):
-    """Instance norm over the real rows of each item, forward and backward in a few fused passes.
-
-    Written here since torch's instance norm has no mask: composed of elementwise ops with
-    autograd, the masked norms made a padded training step twice as slow (docs/speed.md, "Kernels").
-    ``y = w (x − μ) r`` with ``μ``, ``r = (var + eps)^{-1/2}`` over the rows where ``w = 1``;
-    ``dx = r w (g − mean_w(g) − y mean_w(g y))``.
-    """
+    """Instance norm over each item's real rows (``w = 1``): ``y = w (x − μ) r``,
+    ``r = (var + eps)^{-1/2}``; ``dx = r w (g − mean_w(g) − y mean_w(g y))``."""
 
     @staticmethod
     def forward(ctx, x: Tensor, w: Tensor, eps: float) -> Tensor:  # type: ignore[override]
@@ -45,20 +37,15 @@ class _MaskedInstanceNorm(torch.autograd.Function):
 
 
 class _MaskedBatchNorm(torch.autograd.Function):
-    """Training-mode batch norm over the real rows of a ``(B, C, N)`` batch, fused (see above).
-
-    ``y = w (γ x̂ + β)``, ``x̂ = (x − μ) r`` with per-channel statistics over all real rows;
-    ``dx = γ r w (g − mean_w(g) − x̂ mean_w(g x̂))``. Returns ``y`` and the batch statistics
-    (mean, biased variance) for the running averages.
-    """
+    """Training batch norm over the real rows: ``y = w (γ x̂ + β)``, ``x̂ = (x − μ) r``;
+    ``dx = γ r w (g − mean_w(g) − x̂ mean_w(g x̂))``. Returns ``y``, the mean and biased variance."""
 
     @staticmethod
     def forward(ctx, x: Tensor, w: Tensor, weight: Tensor, bias: Tensor, eps: float):  # type: ignore[override]
         cnt = w.sum().clamp_min(1.0)
         mean = torch.bmm(x, w.transpose(1, 2)).sum(0, keepdim=True) / cnt  # (1, C, 1)
         xhat = (x - mean).mul_(w)
-        # per (item, channel) over the contiguous last axis, then over items: a strided (0, 2)
-        # reduction is several times slower
+        # over the contiguous last axis first: a strided (0, 2) reduction is several times slower
         var = torch.linalg.vector_norm(xhat, dim=-1, keepdim=True).square_().sum(0, keepdim=True).div_(cnt)
         rstd = (var + eps).rsqrt()
         xhat.mul_(rstd)
@@ -78,14 +65,8 @@ class _MaskedBatchNorm(torch.autograd.Function):
 
 
 def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
-    """Instance norm over the correspondences of each item (no affine).
-
-    ``(x − mean_N) / sqrt(var_N + eps)`` with the biased variance, over real rows only
-    (:class:`_MaskedInstanceNorm`), padding rows 0.
-
-    Args:
-        x: :math:`(B, C, N)`; mask: :math:`(B, N)` or None.
-    """
+    """``(x − mean_N) / sqrt(var_N + eps)`` of :math:`(B, C, N)` over the real rows of ``mask``
+    :math:`(B, N)` (or all), biased variance, no affine; padding rows 0."""
     if mask is None and x.shape[-1] > 1:
         if torch.is_grad_enabled() and x.requires_grad and _raw_moment_norm_ok(x):
             b, c, n = x.shape
@@ -98,14 +79,12 @@ def instance_norm(x: Tensor, mask: Tensor | None, eps: float) -> Tensor:
 
 
 def _tracing() -> bool:
-    """Under ``torch.compile`` or ``torch.export``: the plain ops trace into one program (the
-    CPU fast path branches on the batch size)."""
+    """Under ``torch.compile``/``torch.export``, where the plain ops trace into one program."""
     compiler = torch.compiler
     return bool(compiler.is_compiling() or (hasattr(compiler, "is_exporting") and compiler.is_exporting()))
 
 
-# the raw-moment variance E[x²] − mean² loses ~eps·(1 + mean²/var) of itself to cancellation:
-# above this ratio (rare: a channel far from zero mean) the centred two-pass variance instead
+# above this mean² / var the raw-moment variance E[x²] − mean² loses digits: two-pass instead
 _RAW_MOMENT_MAX_RATIO = 100.0
 
 
@@ -119,18 +98,9 @@ def _raw_moment_norm_ok(x: Tensor) -> bool:
 
 
 class _BatchNormTrain(torch.autograd.Function):
-    """Training-mode batch norm of an unmasked :math:`(B, C, N)`, statistics over ``(B, N)``.
-
-    The numbers of ``F.batch_norm(x, None, None, weight, bias, training=True)`` up to rounding,
-    with fewer passes over memory on the CPU: torch's training forward takes its statistics in
-    a Welford pass that is slow there (docs/speed.md, "Kernels"). Here
-    the mean and the biased variance come from the raw moments (a sum and a norm over the
-    contiguous last axis; the centred two-pass variance where ``mean² > 100 var``, whose raw form
-    would lose digits), the output from one eval-mode ``batch_norm`` pass with them, and the
-    backward is torch's ``native_batch_norm_backward``. An instance norm is this on the
-    ``(1, B C, N)`` view (:func:`instance_norm`). Returns ``y`` and the batch's mean and biased
-    variance :math:`(C,)` (for the running averages). First-order gradients only.
-    """
+    """``F.batch_norm(x, training=True)`` of an unmasked :math:`(B, C, N)` with raw-moment statistics
+    (no Welford pass), one eval-mode pass and torch's backward. Returns ``y``, mean, biased var
+    :math:`(C,)`; an instance norm is this on the ``(1, B C, N)`` view. First-order gradients."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor | None, bias: Tensor | None, eps: float):  # type: ignore[override]
@@ -157,26 +127,13 @@ class _BatchNormTrain(torch.autograd.Function):
 
 
 class _InstanceBatchNormTrain(torch.autograd.Function):
-    """``BN(IN(x))`` in training mode for an unmasked :math:`(B, C, N)`: the statistics once, one pass.
+    """``BN(IN(x))`` in training mode, unmasked :math:`(B, C, N)`: one set of statistics, one pass.
 
-    The network's unit is ``IN → BN → ReLU → Conv``. An instance-normalised row
-    ``x̂ = (x − μ) r`` (``r = (v + ε_IN)^{-1/2}``) has mean 0 and variance ``q = v r²``, so the
-    batch norm that follows sees the batch mean 0 and the biased batch variance
-    ``σ² = mean_B(q)`` per channel without a pass over ``x̂``:
-    ``y = γ s r (x − μ) + β`` with ``s = (σ² + ε_BN)^{-1/2}``, one eval-mode ``batch_norm``
-    pass over ``x`` with per-row statistics. The backward is that of the composition, in closed
-    form: with ``w = γ s``, ``G1 = Σ_N g``, ``G2 = Σ_N g x̂`` and ``P = Σ_B G2 / (B N)``,
-    ``dx = w r (g − G1/N − x̂ (G2/N + s² P (1 − q)))``, ``dγ = s Σ_B G2``, ``dβ = Σ_B G1``:
-    torch's ``native_batch_norm_backward`` on the ``(1, B C, N)`` view gives the instance-norm
-    part (and ``G1``, ``G2`` as its weight and bias gradients), one ``addcmul`` the rest.
-
-    Written here since no torch op fuses the two: composed, the pair took two sets of
-    statistics, wrote and saved ``x̂`` (1.6 MB per unit at ``(8, 128, 400)``, 48 units a step)
-    and ran two backward passes. The same numbers as ``F.batch_norm(F.instance_norm(x))`` in
-    training mode up to rounding (tests: float64, gradcheck). The mean and variance come from
-    the raw moments as in :class:`_BatchNormTrain` (the centred two-pass variance where
-    ``mean² > 100 var``). Returns ``y`` and ``σ²`` :math:`(C,)` for the running variance (the
-    running mean's batch value is 0). First-order gradients only.
+    ``x̂ = (x − μ) r`` has mean 0 and variance ``q = v r²``, so the BN sees ``σ² = mean_B(q)``:
+    ``y = γ s r (x − μ) + β``, ``s = (σ² + ε_BN)^{-1/2}``. Backward with ``w = γ s``,
+    ``G1 = Σ_N g``, ``G2 = Σ_N g x̂``, ``P = Σ_B G2 / (B N)``:
+    ``dx = w r (g − G1/N − x̂ (G2/N + s² P (1 − q)))``, ``dγ = s Σ_B G2``, ``dβ = Σ_B G1``.
+    Returns ``y`` and ``σ²`` :math:`(C,)`. First-order gradients only.
     """
 
     @staticmethod
@@ -191,7 +148,6 @@ class _InstanceBatchNormTrain(torch.autograd.Function):
         bvar = q.mean(0)
         s = (bvar + bn_eps).rsqrt()
         scale = s if weight is None else weight * s
-        # per-row weights of the (1, B C, N) view; expand + reshape, a third of `repeat`'s overhead
         shift = None if bias is None else bias.expand(b, c).reshape(-1)
         flat = x.reshape(1, b * c, n)
         rows = scale.expand(b, c).reshape(-1)
@@ -199,7 +155,7 @@ class _InstanceBatchNormTrain(torch.autograd.Function):
         ctx.save_for_backward(x, weight, mean, rstd, q, s)
         ctx.in_eps = in_eps
         ctx.mark_non_differentiable(bvar)
-        # not a view for autograd: the unit's ReLU may then run in place on it (its backward needs x)
+        # not a view for autograd, so that the unit's ReLU may run in place on it
         return torch.ops.aten._unsafe_view(y, (b, c, n)), bvar
 
     @staticmethod
@@ -230,19 +186,9 @@ class _InstanceBatchNormTrain(torch.autograd.Function):
 
 
 class _MaskedInstanceBatchNorm(torch.autograd.Function):
-    """``BN(IN(x))`` in training mode over the real rows of a padded :math:`(B, C, N)` batch.
-
-    :class:`_InstanceBatchNormTrain` with weights ``w`` (1 on real rows): the instance norm's
-    statistics over each item's ``n_b`` real rows, ``x̂ = w (x − μ) r``; the batch norm's mean
-    over all real rows is 0 and its biased variance ``σ² = Σ_B n_b q / Σ_B n_b`` with
-    ``q = v r²``; ``y = w (γ s x̂ + β)``, 0 on padding rows. Backward, with ``G1 = Σ_N w g``,
-    ``G2 = Σ_N g x̂`` and ``P = Σ_B G2 / Σ_B n_b``:
-    ``dx = w r γ s (g − G1/n_b − x̂ (G2/n_b + s² P (1 − q)))``, ``dγ = s Σ_B G2``,
-    ``dβ = Σ_B G1``. One saved tensor (``x̂``) and about half the passes over memory of the
-    masked instance norm and batch norm composed (:class:`_MaskedInstanceNorm`,
-    :class:`_MaskedBatchNorm`), which a padded training batch (real pairs of different sizes)
-    runs 48 times a step. Returns ``y`` and ``σ²`` :math:`(C,)`.
-    """
+    """:class:`_InstanceBatchNormTrain` over each item's ``n_b`` real rows (weights ``w``):
+    ``σ² = Σ_B n_b q / Σ_B n_b``, ``y = w (γ s x̂ + β)``; with ``G1 = Σ_N w g``, ``G2 = Σ_N g x̂``,
+    ``P = Σ_B G2 / Σ_B n_b``: ``dx = w r γ s (g − G1/n_b − x̂ (G2/n_b + s² P (1 − q)))``."""
 
     @staticmethod
     def forward(ctx, x: Tensor, w: Tensor, weight: Tensor, bias: Tensor, in_eps: float, bn_eps: float):  # type: ignore[override]
@@ -277,13 +223,8 @@ class _MaskedInstanceBatchNorm(torch.autograd.Function):
 
 
 def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float, mask: Tensor | None = None) -> Tensor:
-    """``bn(instance_norm(x, mask), mask)`` for :math:`(B, C, N)` with ``bn`` in training mode.
-
-    One fused function that updates ``bn``'s running statistics as ``BatchNorm1d`` would:
-    :class:`_InstanceBatchNormTrain` for an unmasked batch on the CPU,
-    :class:`_MaskedInstanceBatchNorm` for a padded batch (any device; in float32 under
-    autocast, like the masked norms it replaces); elsewhere the two norms composed.
-    """
+    """``bn(instance_norm(x, mask), mask)`` for :math:`(B, C, N)`, fused where it can be; ``bn``'s
+    running statistics move as ``BatchNorm1d``'s would."""
     if mask is not None and not bool(mask.all()):
         if not (bn.training and bn.affine and x.shape[-1] > 1):
             return bn(instance_norm(x, mask, in_eps), mask)
@@ -302,20 +243,8 @@ def instance_batch_norm(x: Tensor, bn: MaskedBatchNorm, in_eps: float, mask: Ten
 
 
 def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> Tensor:
-    """``weight · IN(x) + bias`` per channel, for an unmasked :math:`(B, C, N)`, ``N > 1``.
-
-    The same numbers as ``F.instance_norm(x, weight=weight, bias=bias, eps=eps)`` up to rounding,
-    faster on CPU: the statistics are two plain reductions over the contiguous last axis (the
-    mean, then the norm of ``x − mean``: the two-pass variance, no cancellation) and the map is
-    one eval-mode ``batch_norm`` pass with them as its "running" statistics. Torch's own
-    instance norm runs a training-mode batch norm on a ``(1, B C, N)`` view, whose Welford
-    statistics are slow on CPU (docs/speed.md, "Kernels"). With gradients required, and off the
-    CPU (cuDNN's fused norm may well be faster), it is
-    ``F.instance_norm`` (batch norm has no gradient for its running statistics).
-
-    Args:
-        x: :math:`(B, C, N)`; weight, bias: :math:`(C,)`.
-    """
+    """``F.instance_norm(x, weight, bias)`` of an unmasked :math:`(B, C, N)` (weight, bias
+    :math:`(C,)`): on the CPU without gradients, two-pass statistics and one eval-mode pass."""
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)
     if needs_grad or x.device.type != "cpu" or _tracing():
         return F.instance_norm(x, weight=weight, bias=bias, eps=eps)
@@ -330,11 +259,8 @@ def instance_norm_affine(x: Tensor, weight: Tensor, bias: Tensor, eps: float) ->
 
 
 class MaskedBatchNorm(nn.BatchNorm1d):
-    """``BatchNorm1d`` over ``(B, C, N)`` whose training statistics count real rows only.
-
-    Its parameters and buffers are those of ``nn.BatchNorm1d``, so checkpoints load as is.
-    In eval mode (running statistics) it is exactly ``BatchNorm1d``.
-    """
+    """``BatchNorm1d`` over ``(B, C, N)`` whose training statistics count real rows only (same
+    parameters and buffers; in eval mode exactly ``BatchNorm1d``)."""
 
     def eval_affine(self) -> tuple[Tensor, Tensor]:
         """The eval-mode map ``BN(x) = scale · x + shift`` per channel, from the running statistics."""
@@ -368,8 +294,8 @@ class MaskedBatchNorm(nn.BatchNorm1d):
         return y
 
     def update_running(self, mean: Tensor, var: Tensor, cnt: Tensor | float) -> None:
-        """Move the running statistics towards a batch's ``mean`` and biased ``var`` :math:`(C,)`
-        over ``cnt`` rows, as ``BatchNorm1d`` does (unbiased variance, momentum or cumulative)."""
+        """Move the running statistics towards a batch's ``mean`` and biased ``var`` over ``cnt``
+        rows, as ``BatchNorm1d`` does."""
         if not (self.track_running_stats and self.running_mean is not None and self.running_var is not None):
             return
         with torch.no_grad():

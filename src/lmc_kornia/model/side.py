@@ -1,10 +1,5 @@
-"""Side information: what the matcher knows about each match, as extra network inputs.
-
-Channels: ``ratio`` (Lowe's ``d1 / d2``), ``mutual`` (mutual nearest neighbour, 0/1) and
-``match_scores`` (a learned matcher's confidence), each a value and a "present" flag in the
-geometry embedding, so that one weight serves descriptor and learned matchers and a channel not
-given adds exactly nothing (the decision and its numbers: docs/usage.md). :data:`SOURCES` names
-the channel sets an input may give; one that gives none of its weight's sets is refused.
+"""Side information: ``ratio`` (Lowe's ``d1 / d2``), ``mutual`` (0/1) and ``match_scores`` (a
+learned matcher's confidence), each a value and a "present" flag (why: docs/usage.md).
 """
 
 from __future__ import annotations
@@ -50,18 +45,11 @@ def side_tensor(
     """The network's side input :math:`(B, N, 2S)`, ``S = len(side_info)``, from per-match tensors.
 
     Args:
-        side_info: the weight's channels (``LMCNet.conf["side_info"]``).
-        inputs: ``ratio``, ``mutual``, ``match_scores`` :math:`(B, N)` (None or missing: not given).
-        like: the correspondences :math:`(B, N, 4)` (shape, dtype, device).
-        mask: :math:`(B, N)` real rows (padding rows are not checked and become 0).
+        side_info: the weight's channels; inputs: ``ratio``, ``mutual``, ``match_scores`` :math:`(B, N)`.
+        like: the correspondences :math:`(B, N, 4)`; mask: :math:`(B, N)` real rows.
 
-    Returns:
-        None for a coordinates-only weight (side inputs it does not read are ignored), else
-        the ``S`` values (0 where not given, and on padding) then the ``S`` present flags.
-
-    Raises:
-        ValueError: the given channels are none of the weight's accepted sets (naming the
-            missing ones), a wrong shape, or values outside [0, 1] / NaN on real rows.
+    Returns None for a coordinates-only weight, else the ``S`` values then the ``S`` present flags.
+    Raises ValueError naming missing channels, a wrong shape or values outside [0, 1].
     """
     if not side_info:
         return None
@@ -103,8 +91,7 @@ def side_tensor(
     return torch.stack(cols + flags, -1)
 
 
-#: the pre-filters of :func:`prefilter_mask`; ``"auto"``: ``"mutual"`` for weights that read the
-#: mutual flag (selected on the validation scenes: docs/regimes_eval.md), else ``"none"``
+#: the pre-filters of :func:`prefilter_mask`; ``"auto"``: ``"mutual"`` for weights reading ``mutual``
 PREFILTERS = ("auto", "none", "mutual")
 #: logits are clipped to ±LOGIT_CLIP before the sigmoid (the reference's clipping)
 LOGIT_CLIP = 10.0
@@ -127,17 +114,9 @@ def resolve_prefilter(prefilter: str, side_info: Sequence[str]) -> str:
 
 
 def prefilter_mask(prefilter: str, given: Mapping[str, Tensor | None], mask: Tensor) -> Tensor:
-    """The rows the network scores :math:`(B, N)`: ``mask & (mutual > 0.5)`` for descriptor
-    matching (``given`` has ``mutual`` and no ``match_scores``) with ``prefilter="mutual"``,
-    else ``mask``.
-
-    Why: a kNN graph over raw nearest-neighbour putatives (5-20 % inliers) is mostly outliers'
-    neighbourhoods; the network scores the mutual subset of the same putatives better than all
-    of them, and in half the time (docs/regimes_eval.md, docs/speed.md). A learned matcher's
-    matches (``match_scores`` given) are not filtered: its non-mutual matches are often right
-    (after DISK + LightGlue the filter cost 3-6 points of AUC@10). The dropped rows get
-    :data:`PREFILTERED_LOGIT`.
-    """
+    """The rows scored :math:`(B, N)`: with ``prefilter="mutual"`` and descriptor cues (``mutual``, no
+    ``match_scores``) ``mask & mutual``, else ``mask``. The mutual subset scores better and faster
+    (docs/regimes_eval.md); a learned matcher's matches are not filtered."""
     mutual = given.get("mutual")
     if prefilter == "none" or mutual is None or given.get("match_scores") is not None:
         return mask
@@ -150,14 +129,11 @@ def descriptor_cues(
     """``ratio`` and ``mutual`` :math:`(M,)` of matches ``idxs`` :math:`(M, 2)` between descriptors.
 
     Args:
-        desc0, desc1: :math:`(N_0, D)`, :math:`(N_1, D)`; idxs: indices into them (kornia's
-            matcher output; each ``idxs[:, 0]`` matched to its nearest neighbour, as ``"nn"``,
-            ``"snn"``, ``"mnn"`` give); dm: their L2 distance matrix :math:`(N_0, N_1)` when the
-            caller has it (None: computed here).
+        desc0, desc1: :math:`(N_0, D)`, :math:`(N_1, D)`; idxs: kornia's nearest-neighbour matches.
+        dm: their L2 distance matrix :math:`(N_0, N_1)` if the caller has it.
 
     Returns:
-        Lowe's ratio ``d1/d2`` of the best two L2 distances of each ``desc0`` row (1 where it
-        has no second neighbour or both are 0), and 1.0 where the match is mutual (else 0.0).
+        Lowe's ``d1/d2`` of each ``desc0`` row (1 without a second neighbour) and the mutual flag.
     """
     dm = torch.cdist(desc0.float(), desc1.float()) if dm is None else dm.float()
     i0, i1 = idxs[:, 0].long(), idxs[:, 1].long()

@@ -1,10 +1,5 @@
-"""Checkpoints a training run can always resume from, and a best checkpoint that survives resumes.
-
-- :class:`LastCheckpoint`: ``last.ckpt`` after every validation (never before one that is due),
-  every ``every_n_train_steps``, at the end and on SIGTERM, written atomically (Lightning's
-  ``save_last`` writes it only when the score improves).
-- :class:`BestCheckpoint`: ``ModelCheckpoint`` keeping its best score and path across a resume
-  into another directory. Why each rule: docs/reliability.md.
+"""``last.ckpt`` a run can always resume from (:class:`LastCheckpoint`) and a best checkpoint that
+survives resumes (:class:`BestCheckpoint`); the rules: docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -25,16 +20,8 @@ log = logging.getLogger(__name__)
 
 
 class LastCheckpoint(Checkpoint):
-    """Keep ``<dirpath>/last.ckpt`` up to date (see the module docstring).
-
-    Args:
-        dirpath: the folder of ``last.ckpt``.
-        every_n_train_steps: also write it every this many optimizer steps (0: only at
-            validation, interruption and the end).
-
-    Lightning runs checkpoint callbacks after all others and in the order given: list this one
-    after the :class:`BestCheckpoint`, so that the state it writes holds the latest best score.
-    """
+    """``<dirpath>/last.ckpt``, atomically, after every validation (never before a due one), every
+    ``every_n_train_steps`` (0: never), at the end and on SIGTERM. List it after :class:`BestCheckpoint`."""
 
     FILENAME = "last.ckpt"
 
@@ -84,11 +71,8 @@ class LastCheckpoint(Checkpoint):
     def on_exception(
         self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
     ) -> None:
-        # SIGTERM (Lightning raises SIGTERMException after the current batch, validation
-        # included): keep the state reached, so that the same command with ckpt_path= resumes it.
-        # Any other exception (an error inside a step, Ctrl-C) can come mid-batch, after the
-        # batch was drawn from the data stream: a state saved then would resume one batch ahead,
-        # so the last resume point written at a boundary is kept
+        # SIGTERM comes after a batch: keep the state. Other exceptions may come mid-batch (the
+        # stream one batch ahead), so the last resume point written at a boundary is kept
         if not isinstance(exception, SIGTERMException):
             log.warning(
                 "%s during training: %s keeps the last state written before it",
@@ -96,8 +80,7 @@ class LastCheckpoint(Checkpoint):
                 self.path,
             )
             return
-        # a state saved inside a validation would resume it with part of its metrics lost: the
-        # last write (before the batch that the validation follows) is kept instead
+        # inside a validation: keep the write before its batch (a resume would lose metrics)
         if trainer.state.fn != "fit" or trainer.validating:
             return
         try:
@@ -107,12 +90,7 @@ class LastCheckpoint(Checkpoint):
 
 
 class BestCheckpoint(ModelCheckpoint):
-    """``ModelCheckpoint`` whose best score and best path survive a resume into a new directory.
-
-    Lightning restores them only when ``dirpath`` is unchanged. Here they are restored always:
-    the best checkpoint of the earlier run stays where it is (Lightning never deletes files
-    outside the current ``dirpath``) until a better one is saved in the new directory.
-    """
+    """``ModelCheckpoint`` whose best score and path survive a resume into a new directory."""
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         best = state_dict.get("best_model_path") or ""
@@ -136,12 +114,7 @@ class BestCheckpoint(ModelCheckpoint):
 
 
 def validation_follows(trainer: L.Trainer) -> bool:
-    """Whether Lightning validates right after the training batch that has just ended.
-
-    Lightning's own decision (``_should_check_val_fx`` of its epoch loop: the validation
-    interval, the last batch of a finite loader, a requested stop); a Lightning without it
-    answers True, so that the write waits for the validation (``on_validation_end``).
-    """
+    """Whether Lightning validates right after this batch (its ``_should_check_val_fx``; True without it)."""
     loop = trainer.fit_loop.epoch_loop
     try:
         return bool(loop._should_check_val_fx(trainer.fit_loop._data_fetcher))
@@ -150,20 +123,8 @@ def validation_follows(trainer: L.Trainer) -> bool:
 
 
 class RunSettings(L.Callback):
-    """Keeps the run's resolved settings in its checkpoints and names what a resume changed.
-
-    A resume with other settings (``model.k_e``, ``data.batch_size``, ``seed``, a new schedule)
-    is allowed (a schedule cut short is a common, deliberate change) but never silent: every
-    changed key is logged as a warning and kept in :attr:`changes`, which ``train`` records in
-    the refiner's meta (``resumed_with_changes``).
-
-    It also keeps the training time of all legs together (:meth:`train_seconds`), which the
-    ablation table divides by the steps.
-
-    Args:
-        settings: the run's settings (plain values); keys that may differ between the legs of
-            one run (``ckpt_path``) are left out by the caller.
-    """
+    """Keeps the run's ``settings`` in its checkpoints: a resume with other settings warns and lists
+    every changed key in :attr:`changes`; also the training time of all legs (:meth:`train_seconds`)."""
 
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
@@ -208,15 +169,8 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def refiner_from_checkpoint(path: str | os.PathLike, threshold: float | None = None) -> Any:
-    """The :class:`~lmc_kornia.LMCRefiner` of a training checkpoint (``checkpoints/*.ckpt``).
-
-    Its network, normalisation and threshold (or ``threshold``), without building the training
-    module (no teacher, no data): to score or ship a checkpoint other than the run's
-    ``lmc_refiner.pt`` (e.g. one step of ``callbacks.model_checkpoint.save_top_k=-1``).
-
-    Raises:
-        ValueError: a file that is not a Lightning checkpoint of :class:`LMCLightningModule`.
-    """
+    """The :class:`~lmc_kornia.LMCRefiner` of a training checkpoint (network, normalisation, its or the
+    given ``threshold``), without the training module. Raises ValueError for another file."""
     from lmc_kornia.model.weights import load_checkpoint_file
     from lmc_kornia.refiner import LMCRefiner
 

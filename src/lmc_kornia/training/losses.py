@@ -1,15 +1,5 @@
-"""Training losses of LMCNet (Section 3.5 of the paper, after OANet's recipe).
-
-- :func:`balanced_bce`: the class-balanced classification loss,
-  ``0.5·mean_{pos} −log σ(logit) + 0.5·mean_{neg} −log σ(−logit)`` per item, averaged over
-  the items that have labelled matches. Labels ``+1`` / ``−1``; ``0`` is ignored, which is the
-  dynamic-scene loss (background-to-background matches of DETRAC are neither true nor false).
-- :func:`geometric_loss`: the essential matrix from the weighted 8-point algorithm with
-  weights ``relu(tanh(logit))``, scored by the symmetric squared epipolar distance of
-  ground-truth *virtual* correspondences, clamped at 0.1 (both in
-  :mod:`lmc_kornia.twoview.epipolar`).
-- :func:`distillation_loss`: binary cross-entropy against a teacher's inlier probabilities, to
-  train a smaller network from a trained one (knowledge distillation; not in the paper).
+"""Training losses of LMCNet (Section 3.5, after OANet): the class-balanced BCE, the geometric loss
+(weighted 8-point E scored on virtual matches) and a distillation loss (not in the paper).
 """
 
 from __future__ import annotations
@@ -34,10 +24,7 @@ def balanced_bce(logits: Tensor, labels: Tensor, mask: Tensor | None = None) -> 
         mask: :math:`(B, N)` real rows (padding is ignored).
 
     Returns:
-        0-d tensor: mean over the items with at least one labelled match of ``0.5·L_pos +
-        0.5·L_neg`` (a class absent from an item contributes 0). Items with none (a 0-match
-        pair, padding only, or only label-0 matches) are left out of the mean, so the loss of a
-        batch is that of its labelled items; a batch without any is 0.
+        0-d: ``0.5·L_pos + 0.5·L_neg`` averaged over the items with labelled matches (0 if none).
 
     Example:
         >>> labels = torch.tensor([[True, False, False, False]])
@@ -62,11 +49,7 @@ def balanced_bce(logits: Tensor, labels: Tensor, mask: Tensor | None = None) -> 
 def geometric_loss_from_weights(
     xs: Tensor, weights: Tensor, virtual: Tensor, clamp: float = 0.1, mask: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
-    """Geometric loss for given correspondence weights (see :func:`geometric_loss`).
-
-    Returns:
-        ``(loss, ok)``: the 0-d loss (mean over non-degenerate items, 0 if none) and ``ok`` :math:`(B,)`.
-    """
+    """:func:`geometric_loss` for given weights: ``(loss, ok)``, ``ok`` :math:`(B,)` non-degenerate."""
     w = weights if mask is None else weights * mask.to(weights.dtype)
     e, ok = weighted_eight_point(xs[..., :2], xs[..., 2:], w)
     d = symmetric_epipolar_distance(virtual[..., :2], virtual[..., 2:], e).clamp_max(clamp)
@@ -87,9 +70,7 @@ def geometric_loss(
     Args:
         logits: :math:`(B, N)` inlier logits; weights are ``relu(tanh(logits))``.
         xs: :math:`(B, N, 4)` correspondences in normalised camera coordinates.
-        virtual: :math:`(B, V, 4)` ground-truth virtual correspondences (a 20 x 20 grid in both
-            images corrected onto the true epipolar geometry, see
-            :func:`lmc_kornia.data.datasets.synthetic.virtual_correspondences`).
+        virtual: :math:`(B, V, 4)` ground-truth virtual correspondences.
         clamp: upper clamp of each squared distance (0.1).
         mask: :math:`(B, N)` real rows.
 
@@ -107,9 +88,7 @@ def distillation_loss(logits: Tensor, teacher_logits: Tensor, mask: Tensor | Non
         mask: :math:`(B, N)` real rows.
 
     Returns:
-        0-d tensor: the mean over real rows of ``BCE(σ(logits), σ(teacher_logits))``, the
-        teacher's soft label of every match, labelled or not (0 for an empty batch). It is
-        smallest (the teacher's entropy) where the student's logits equal the teacher's.
+        0-d: the mean over real rows of ``BCE(σ(logits), σ(teacher_logits))`` (0 if none).
 
     Example:
         >>> t = torch.tensor([[3.0, -2.0]])

@@ -1,10 +1,5 @@
-"""Two-view epipolar geometry in torch, the one home of what training and evaluation share.
-
-:func:`weighted_eight_point`, :func:`symmetric_epipolar_distance`, :func:`pose_error_deg` and
-:func:`pose_from_weights`. The 8-point solve is written here, not taken from kornia's
-``find_fundamental``, whose rank-2 SVD has a NaN backward at repeated singular values: this one
-takes the smallest eigenvector of ``Xᵀ W X`` (as OANet), Hartley-normalised with kornia, and gives
-degenerate systems a zero gradient.
+"""Two-view epipolar geometry in torch shared by training and evaluation. The 8-point solve is
+written here: kornia's ``find_fundamental`` has a NaN backward at repeated singular values.
 """
 
 from __future__ import annotations
@@ -25,21 +20,9 @@ def _design(x0: Tensor, x1: Tensor) -> Tensor:
 def weighted_eight_point(
     x0: Tensor, x1: Tensor, weights: Tensor, min_gap: float = 1e-10
 ) -> tuple[Tensor, Tensor]:
-    """Essential (or fundamental) matrix from weighted correspondences, batched and differentiable.
-
-    Minimises ``Σ w_i (x1_iᵀ E x0_i)²`` with ``‖E‖ = 1`` after Hartley normalisation; no rank-2
-    projection (the reference's choice; the loss only needs epipolar lines).
-
-    Args:
-        x0, x1: :math:`(B, N, 2)` points in image 0 and 1 (normalised camera coordinates).
-        weights: :math:`(B, N)` non-negative weights (0 on padding).
-        min_gap: relative gap between the two smallest eigenvalues below which a system
-            counts as degenerate.
-
-    Returns:
-        ``E`` :math:`(B, 3, 3)` with ``x1ᵀ E x0 ≈ 0`` and ``ok`` :math:`(B,)` bool; degenerate
-        items get the identity-free placeholder ``E = 0`` and ``ok = False``.
-    """
+    """``E`` :math:`(B, 3, 3)` minimising ``Σ w_i (x1_iᵀ E x0_i)²``, ``‖E‖ = 1`` (Hartley-normalised, no
+    rank-2 step, as the reference) of ``x0, x1`` :math:`(B, N, 2)`, ``weights`` :math:`(B, N)`, and
+    ``ok`` :math:`(B,)`: false (``E = 0``) where the two smallest eigenvalues are within ``min_gap``."""
     dtype = x0.dtype
     x0d, x1d, wd = x0.double(), x1.double(), weights.double().clamp_min(0.0)
     p0, t0 = normalize_points(x0d, weights=wd)
@@ -64,12 +47,8 @@ def weighted_eight_point(
 def symmetric_epipolar_distance(x0: Tensor, x1: Tensor, e: Tensor, eps: float = 1e-12) -> Tensor:
     """Squared symmetric epipolar distance ``(x1ᵀEx0)² (1/‖(Ex0)_{12}‖² + 1/‖(Eᵀx1)_{12}‖²)``.
 
-    kornia's ``symmetrical_epipolar_distance`` computes the same value without an epsilon
-    (its ``eps`` is unused), so a degenerate ``E`` yields ``inf`` and NaN gradients; here the
-    line norms are floored at ``eps``.
-
-    Args:
-        x0, x1: :math:`(B, V, 2)`; e: :math:`(B, 3, 3)`. Returns :math:`(B, V)`.
+    ``x0, x1`` :math:`(B, V, 2)`, ``e`` :math:`(B, 3, 3)` → :math:`(B, V)`; the line norms are floored
+    at ``eps`` (kornia's ignores its ``eps``: NaN gradients for a degenerate ``E``).
     """
     h0 = torch.cat([x0, torch.ones_like(x0[..., :1])], -1)
     h1 = torch.cat([x1, torch.ones_like(x1[..., :1])], -1)
@@ -102,12 +81,7 @@ def pose_from_weights(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Relative pose from the weighted 8-point essential matrix (no RANSAC; fast validation).
 
-    Args:
-        xs: :math:`(B, N, 4)` correspondences in normalised camera coordinates.
-        weights: :math:`(B, N)`, e.g. ``relu(tanh(logits))`` or LMF's inliers as floats.
-
-    Returns:
-        ``R`` :math:`(B, 3, 3)`, ``t`` :math:`(B, 3)` and ``ok`` :math:`(B,)`.
+    ``xs`` :math:`(B, N, 4)`, ``weights`` :math:`(B, N)` → ``R`` :math:`(B, 3, 3)`, ``t``, ``ok``.
     """
     w = weights if mask is None else weights * mask.to(weights.dtype)
     with torch.no_grad():

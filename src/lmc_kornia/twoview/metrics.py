@@ -1,13 +1,5 @@
-"""Metrics of training and evaluation alike: exact pose AUC, OANet's histogram mAP, per-pair F1.
-
-- pose errors (``max(R_err, t_err)`` in degrees, t up to sign) come from
-  :func:`lmc_kornia.twoview.epipolar.pose_error_deg`;
-- ``AUC@τ``: area under the recall-vs-error curve up to τ, divided by τ (exact trapezoid
-  over the sorted errors, as SuperGlue and glue-factory report it).
-- ``mAP@τ`` (OANet/LMCNet tables): the mean of the accuracies ``P(err < s)`` for
-  ``s = 5, 10, ..., τ``; reported under its own name since it is not the AUC.
-- :func:`prf`: precision, recall and F1 of a kept set against per-match labels (the
-  evaluation's and the training's threshold tuning's one convention).
+"""Metrics of training and evaluation alike: exact pose ``AUC@τ`` (SuperGlue's), OANet's histogram
+``mAP@τ`` (mean of ``P(err < s)``, s = 5, 10, ..., τ) and the one per-pair F1 (:func:`prf`).
 """
 
 from __future__ import annotations
@@ -24,14 +16,8 @@ from lmc_kornia.twoview.epipolar import pose_error_deg
 
 
 def pose_auc(errors: Sequence[float] | np.ndarray, thresholds: Sequence[float] = (5, 10, 20)) -> list[float]:
-    """Exact area under the cumulative error curve up to each threshold, normalised to [0, 1].
-
-    The recall curve joins ``(0, 0)`` and ``(e_i, i / n)`` for the sorted errors and stays flat
-    from the last error below τ up to τ (the convention of SuperGlue and glue-factory).
-
-    Args:
-        errors: pose errors in degrees (``inf`` for failures).
-        thresholds: τ values in degrees.
+    """Exact area under the recall-vs-error curve up to each τ (``thresholds``, degrees), over τ, of
+    ``errors`` in degrees (``inf``: failures), as SuperGlue and glue-factory.
 
     Example:
         >>> [round(a, 3) for a in pose_auc([1.0, 3.0, float("inf")], thresholds=(5, 10))]
@@ -95,12 +81,8 @@ class PoseAUC(Metric):
 
 
 def prf(kept: np.ndarray, labels: np.ndarray) -> tuple[float, float, float]:
-    """Precision, recall, F1 of ``kept`` against labels in {+1, −1, 0} (0 ignored).
-
-    ``kept``: :math:`(N,)` bool; ``labels``: :math:`(N,)` (bool labels: true inlier, false
-    outlier, none ignored). A pruner that keeps nothing has precision 0 (and so F1 0) unless there
-    is nothing to keep; without inliers recall is 1.
-    """
+    """Precision, recall, F1 of ``kept`` :math:`(N,)` against ``labels`` in {+1, −1, 0} (0 ignored) or
+    bool. Nothing kept: precision 0 unless there is nothing to keep; no inliers: recall 1."""
     labels = np.asarray(labels)
     if labels.dtype == bool:  # False is an outlier here, not an ignored 0
         labels = np.where(labels, 1, -1)
@@ -115,14 +97,7 @@ def prf(kept: np.ndarray, labels: np.ndarray) -> tuple[float, float, float]:
 def pair_prf(kept: Tensor, labels: Tensor, mask: Tensor | None = None) -> Tensor:
     """:func:`prf` of every pair of a batch and every threshold, in torch: :math:`(G, B, 3)`.
 
-    Args:
-        kept: :math:`(G, B, N)` bool, the matches kept at each of G thresholds.
-        labels: :math:`(B, N)` in {+1, −1, 0} (0 ignored), or bool (true inlier, false
-            outlier); mask: :math:`(B, N)` real rows.
-
-    Returns:
-        precision, recall and F1 per threshold and pair, with :func:`prf`'s convention (nothing
-        kept: precision 1 if there was nothing to keep, else 0; no inliers: recall 1).
+    ``kept`` :math:`(G, B, N)` at G thresholds, ``labels`` and ``mask`` :math:`(B, N)`.
     """
     if labels.dtype == torch.bool:  # False is an outlier here, not an ignored 0
         labels = labels.to(torch.int8) * 2 - 1
@@ -141,11 +116,8 @@ def pair_prf(kept: Tensor, labels: Tensor, mask: Tensor | None = None) -> Tensor
 class PairF1(Metric):
     """Mean per-pair precision, recall and F1 at each threshold of a grid (the evaluation's convention).
 
-    ``update(probs (B, N), labels (B, N), mask (B, N))`` scores each pair with :func:`pair_prf` at
-    every threshold of ``grid`` (kept: ``probs > t``); pairs without real rows are skipped.
-    ``compute()`` gives ``{"precision", "recall", "f1"}`` tensors :math:`(G,)`: the same numbers as
-    :func:`prf` averaged over pairs, so checkpoint selection, threshold tuning and the
-    evaluation's tables use one F1.
+    ``update(probs, labels, mask)`` :math:`(B, N)`, ``compute()``: ``{"precision", "recall", "f1"}``
+    :math:`(G,)`, :func:`prf` averaged over pairs with real rows (kept: ``probs > t``).
     """
 
     full_state_update = False

@@ -1,18 +1,5 @@
-# LMCNet options (lmc_kornia.model.LMCNet.default_conf): the paper's defaults
-channels: 128
-clusters: 128
-num_blocks: 4
-knn: 8
-sigma: 0.1
-min_weight: 0.05
-laplacian: reference   # diag(Â1) − Â as the authors; "normalized" for I − Â
-spectral: eig          # "solve": exact (I + ηL)^{-1} by conjugate gradients
-k_e: 32
-eta0: 10.0
-eta_init: 10.0
-eig_method: auto
-image_feats_dim: 0
-geom_feats_dim: 0
-side_info: []          # side information channels: [ratio, mutual] (descriptor matching), [match_scores] (learned matchers)
-use_lc: true
-use_cr: true
+# LMCNet options: every key of lmc_kornia.model.LMCNet.default_conf (its docstring says what each
+# does), stored as the node model/lmcnet_defaults by lmc_kornia.cli.train; add overrides below it
+defaults:
+  - lmcnet_defaults
+  - _self_

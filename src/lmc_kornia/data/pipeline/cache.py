@@ -1,9 +1,5 @@
-"""The HDF5 cache of prepared pairs (written by ``python -m lmc_kornia.prepare``).
-
-Root attributes ``schema_version``, ``source``, ``normalization`` and ``settings``; one group
-``/pairs/<name>`` per pair (``pixels``, ``labels``, cues, sizes, K/R/t, optional eigenpairs) and
-``/rejected/<name>``. A pair is written under a temporary name and renamed when complete, so an
-interrupted run loses nothing (layout and guarantees: data/README.md).
+"""The HDF5 cache of prepared pairs (``python -m lmc_kornia.prepare``): one group per pair, written
+under a temporary name and renamed when complete (layout and guarantees: data/README.md).
 """
 
 from __future__ import annotations
@@ -31,12 +27,7 @@ def _json(value: Any) -> Any:
 
 
 def read_cache(path: str | Path) -> h5py.File:
-    """Open a cache read-only, with errors that name the file and say what to do.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: not a readable HDF5 file (e.g. truncated), or of another schema version.
-    """
+    """Open a cache read-only; FileNotFoundError or ValueError (unreadable, another schema) name it."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"prepared cache not found: {path} (run python -m lmc_kornia.prepare)")
@@ -99,15 +90,8 @@ def open_cache(
     settings: dict[str, Any] | None = None,
     normalization: str | None = None,
 ) -> h5py.File:
-    """Open (or create) a cache for appending.
-
-    An existing cache must have this schema, ``source`` and, where it records them, the same
-    ``settings``: a cache never mixes pairs made in two ways. Partial groups are dropped.
-
-    Raises:
-        ValueError: another schema, source or settings (each difference named), or an
-            unreadable file.
-    """
+    """Open (or create) a cache for appending; partial groups are dropped. An existing cache with
+    another schema, ``source`` or ``settings`` raises ValueError naming each difference."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     want = _json(settings) if settings is not None else None
@@ -146,12 +130,8 @@ def write_group(
     attrs: dict[str, str] | None = None,
     dtype: Any = None,
 ) -> None:
-    """Write one group atomically: under a temporary name, renamed when complete, then flushed.
-
-    The one write path of every HDF5 cache of the project (prepared pairs, evaluation stages):
-    a run interrupted mid-write leaves a ``.partial`` group, which :func:`drop_partial` removes.
-    ``dtype``: arrays are stored in it (None: as they are); 2-D arrays are chunked by rows.
-    """
+    """Write one group atomically (a ``.partial`` name, renamed when complete, flushed): the one write
+    path of every HDF5 cache; ``dtype``: of the stored arrays (None: as they are)."""
     check_free_space(Path(parent.file.filename), arrays)
     tmp = parent.create_group(name + _TMP)
     for key, value in arrays.items():
@@ -173,12 +153,8 @@ class DiskFullError(OSError):
 
 
 def check_free_space(path: Path, arrays: dict[str, Any]) -> None:
-    """Raise :class:`DiskFullError` unless the disk of ``path`` has room for ``arrays`` and headroom.
-
-    Checked before a group is written: HDF5 hit by a full disk mid-write raises from object
-    finalisers and can end the process in a segfault (exit 139, the file in an unknown state);
-    refused before the write, the file stays consistent and the same command resumes later.
-    """
+    """Raise :class:`DiskFullError` unless ``path``'s disk has room for ``arrays``: HDF5 hit by a full
+    disk mid-write can segfault, so the write is refused before it starts."""
     need = sum(np.asarray(v).nbytes for v in arrays.values()) + HEADROOM_BYTES
     free = shutil.disk_usage(path.parent).free
     if free < need:
@@ -204,10 +180,7 @@ def done_names(f: h5py.File) -> set[str]:
 
 
 def write_pair(f: h5py.File, name: str, data: dict[str, Any], attrs: dict[str, str] | None = None) -> None:
-    """Write one pair atomically (temporary group, then rename) and flush.
-
-    Arrays are stored as float32; ``attrs`` (strings, e.g. the image paths) as group attributes.
-    """
+    """Write one pair atomically, arrays as float32, ``attrs`` as group attributes."""
     write_group(f["pairs"], name, data, attrs, dtype=np.float32)
 
 
@@ -219,11 +192,8 @@ def write_rejected(f: h5py.File, name: str, reason: str) -> None:
 def merge_caches(inputs: list[str | Path], output: str | Path) -> dict[str, int]:
     """Merge caches (e.g. the shards of one ``prepare`` run) into ``output``.
 
-    All inputs must share the schema, source, normalisation and settings; a pair name present in
-    two inputs must hold the same data (a shard run twice), else it is an error. The merge is
-    written to a temporary file beside ``output`` (a copy of ``output`` where it exists), flushed
-    and renamed over it: a SIGTERM (exit 143 from ``prepare``), a SIGKILL or an error at any
-    moment leaves ``output`` as it was.
+    Inputs must share schema, source, normalisation and settings, and a pair in two of them the
+    same data. Written to a temporary file renamed over ``output``: a kill leaves it as it was.
 
     Returns:
         ``{"pairs": ..., "rejected": ...}`` counts added to ``output``.

@@ -1,16 +1,6 @@
-"""Endless, reproducible and resumable training streams.
-
-Batch ``j`` of a training run is a pure function of the stream's seed and ``j``: which items it
-holds (a fresh permutation of the dataset per pass over it) and every random choice made while
-loading them (a random subset of a pair's matches, a synthetic pair). A run resumed from a
-checkpoint therefore sees exactly the batches an uninterrupted run would have seen, whatever
-the number of DataLoader workers: the data modules record how many batches the trainer has
-consumed (:class:`ResumableStream`) and start the stream there.
-
-A :class:`StreamSampler` is a ``batch_sampler`` of ``torch.utils.data.DataLoader`` yielding lists
-of :class:`Draw`; datasets read ``draw.index`` and draw their randomness from ``draw.rng()``
-(per item) or ``draw.batch_rng()`` (shared by the items of one batch, e.g. a common number of
-matches so that a batch needs no padding).
+"""Endless, reproducible, resumable training streams: batch ``j`` (its items and every random choice
+made loading them, from ``draw.rng()`` / ``draw.batch_rng()``) is a function of the seed and ``j``,
+so a resumed run sees the batches an uninterrupted one would, whatever the workers.
 """
 
 from __future__ import annotations
@@ -52,16 +42,10 @@ class StreamSampler(Sampler[list[Draw]]):
     """An endless batch sampler: batch ``j`` holds ``batch_size`` draws fixed by ``(seed, j)``.
 
     Args:
-        size: items of the dataset, or None for a generator (every draw has index 0).
-        batch_size: draws per batch.
-        seed: of the permutations and of every draw.
-        start: the first batch (a resumed run starts where the checkpoint left off).
-        rank, world: distributed training: this process makes the batches ``j`` with
-            ``j mod world == rank`` of the one stream (every rank its own batches, none twice).
+        size: items (None: a generator); batch_size; seed; start: the first batch (a resume).
+        rank, world: this process makes the batches with ``j mod world == rank``.
 
-    Sample ``s = j · batch_size + k`` is item ``perm_e[s mod size]`` with ``e = s // size`` and
-    ``perm_e`` a permutation drawn from ``(seed, e)``: every item once per pass, in a new order
-    each pass.
+    Every item once per pass, in a new permutation drawn from ``(seed, pass)`` each pass.
     """
 
     def __init__(
@@ -122,12 +106,8 @@ class ConcatPairs(Dataset):
 
 
 class ResumableStream:
-    """Mixin for a ``LightningDataModule`` whose training loader is a :class:`StreamSampler`.
-
-    Its ``state_dict`` (saved by Lightning in every checkpoint) records how many training
-    batches the trainer has consumed; restored, the next training loader starts there.
-    :meth:`stream` builds the sampler for this process's rank.
-    """
+    """Mixin for a ``LightningDataModule`` whose training loader is a :class:`StreamSampler`: its
+    ``state_dict`` holds the batches consumed, and a restored one starts there."""
 
     _start_batch: int = 0
     trainer: Any
