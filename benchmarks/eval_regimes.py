@@ -21,7 +21,10 @@ Usage::
         --val outputs/prepared/v3_val.h5 --val-internet outputs/prepared/v3_val_internet.h5 --out docs
     python benchmarks/eval_regimes.py --weights <run>/step500.pt <run>/step1000.pt \
         --val outputs/prepared/v3_val.h5 --val-internet outputs/prepared/v3_val_internet.h5 \
-        --sets val_scenes val_internet --out <run>/selection      # checkpoint selection
+        --sets val_scenes val_internet --repeats 5 --weights-only --out <run>/selection  # selection
+
+``--repeats n`` runs RANSAC n times per pair (seeds 0..n-1) and averages the AUC: the measure for
+selecting checkpoints and thresholds (one seed moves it by 1.5-3 points between neighbours).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ MIX = {
     "ratio": "{raw:0,ratio:1,mutual:0,mutual_ratio:0,clean:0,ratio_range:[0.8,0.8]}",
     "mutual": "{raw:0,ratio:0,mutual:1,mutual_ratio:0,clean:0}",
 }
-KEYS = ("auc@5", "auc@10", "auc@20", "f1")
+KEYS = ("auc@5", "auc@10", "auc@20", "f1", "auc@10_std")
 
 
 def _metrics(r: dict[str, Any]) -> dict[str, float]:
@@ -61,10 +64,17 @@ def main() -> None:
     ap.add_argument(
         "--sets", nargs="+", default=None, help="only these sets (e.g. val_scenes val_internet: to select)"
     )
+    ap.add_argument(
+        "--weights-only", action="store_true", help="no baselines (AdaLAM, ratio, RANSAC): to select"
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=1, help="RANSAC runs per pair (seeds 0..n-1), AUC averaged: to select"
+    )
     args = ap.parse_args()
     data, runs = Path(args.data), Path(args.runs)
     limit = [f"max_pairs={args.max_pairs}"] if args.max_pairs else []
-    common = ["plots=false", "visualize=0", *limit]
+    common = ["plots=false", "visualize=0", *limit, f"estimator.repeats={args.repeats}"]
+    suffix = f"_r{args.repeats}" if args.repeats > 1 else ""
     sets: dict[str, list[str]] = {}
     for name, folder in (("nerf_fox_a", "nerf_fox_a"), ("kitti_00", "kitti_odometry_00_first5")):
         sets[name] = [
@@ -103,11 +113,18 @@ def main() -> None:
             base = ["none", "ransac_only", "adalam"] + (["ratio"] if regime == "raw" else [])
             if cached:
                 base.remove("adalam")  # caches keep no keypoint orientations or scales
-            tag = f"{name}_{regime}"
+            tag = f"{name}_{regime}{suffix}"
             res = {
                 p: _metrics(r)
-                for p, r in _run(
-                    tag, [*inp, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"], runs, args.reuse
+                for p, r in (
+                    {}
+                    if args.weights_only
+                    else _run(
+                        tag,
+                        [*inp, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"],
+                        runs,
+                        args.reuse,
+                    )
                 ).items()
             }
             for spec in args.weights:

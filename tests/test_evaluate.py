@@ -377,3 +377,59 @@ def test_every_estimator_is_built_from_its_yaml_and_a_new_one_needs_only_a_class
     assert isinstance(pose.estimator, _FixedPose) and pose.estimator.angle == 3
     with pytest.raises(ValueError, match="unexpected keyword argument 'iters'"):
         build_pose(_cfg(["+estimator.iters=5"]))
+
+
+class _SeededPose:
+    """A stand-in seeded estimator: its rotation error (degrees) is its seed, so that each repeat's
+    AUC is known."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+
+    def __call__(self, x0, x1, threshold=None, confidence=None):
+        import cv2
+
+        R = cv2.Rodrigues(np.array([0.0, 0.0, np.deg2rad(self.seed)]))[0]
+        return {"success": True, "R": R, "t": np.array([1.0, 0, 0]), "inliers": np.ones(len(x0), bool)}
+
+
+def test_estimator_repeats_average_the_pose_auc_over_seeds():
+    """estimator.repeats=n: n estimates per pair with seeds seed..seed+n-1; AUC and mAP are the mean
+    over them (a less noisy selection measure), pose_err stays the first seed's."""
+    from lmc_kornia.evaluation.report import score_pruners, summarize
+    from lmc_kornia.twoview.estimators import OpenCVEstimator, PairPose, PoselibEstimator
+    from lmc_kornia.twoview.metrics import pose_auc
+
+    rec = {
+        "name": "p",
+        "norm": "intrinsics",
+        "xs": np.random.default_rng(0).uniform(-0.5, 0.5, (50, 4)),
+        "R": np.eye(3),
+        "t": np.array([1.0, 0.0, 0.0]),
+    }
+    keep_all = {"none": lambda r: np.ones(len(r["xs"]), bool)}
+    pose = PairPose(_SeededPose(seed=2), repeats=3)
+    assert pose.seeds() == [2, 3, 4]
+    rows = score_pruners([rec, dict(rec, name="q")], keep_all, pose)["none"]["per_pair"]
+    assert [r["pose_errs"] for r in rows] == [pytest.approx([2.0, 3.0, 4.0], abs=1e-6)] * 2
+    assert rows[0]["pose_err"] == pytest.approx(2.0, abs=1e-6) and pose.estimator.seed == 2
+    summary = summarize(rows)
+    expected = np.mean([pose_auc([e, e])[1] for e in (2.0, 3.0, 4.0)])
+    assert summary["auc@10"] == pytest.approx(expected, abs=1e-6) and summary["pose_repeats"] == 3
+    assert summary["auc@10_std"] > 0
+    one = summarize(score_pruners([rec], keep_all, PairPose(_SeededPose(seed=2)))["none"]["per_pair"])
+    assert one["auc@10"] == pytest.approx(pose_auc([2.0])[1], abs=1e-6) and "pose_repeats" not in one
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        PairPose(OpenCVEstimator(), repeats=0)
+    with pytest.raises(ValueError, match="needs an estimator with a seed"):
+        PairPose(OpenCVEstimator(seed=None), repeats=2)
+    unseeded = PoselibEstimator.__new__(PoselibEstimator)  # no poselib needed to be refused
+    with pytest.raises(ValueError, match="PoselibEstimator has none"):
+        PairPose(unseeded, repeats=2)
+    assert build_pose_repeats(["estimator.repeats=4"]) == 4
+
+
+def build_pose_repeats(overrides):
+    from lmc_kornia.cli.evaluate import build_pose
+
+    return build_pose(_cfg(overrides)).repeats

@@ -176,6 +176,13 @@ def test_sigterm_during_a_write_leaves_a_readable_cache_without_the_pair(tmp_pat
         assert sorted(f["pairs"]) == ["a"]
     ds = PreparedPairs(path)
     assert len(ds) == 1 and np.array_equal(ds[0]["pixels"], _pair(3)["pixels"])
+    # a DataLoader worker gets the dataset pickled: without the open handle, and it reads alike
+    import pickle
+
+    assert ds._file is not None
+    copy = pickle.loads(pickle.dumps(ds))
+    assert copy._file is None and ds._file is not None
+    assert np.array_equal(copy[0]["pixels"], ds[0]["pixels"])
 
 
 @pytest.mark.realdata

@@ -57,7 +57,7 @@ def _plain(node: Any) -> Any:
 
 #: keys of ``cfg.estimator`` that are the pair's threshold (:class:`PairPose`) or a pruner's, not
 #: the estimator class's own (eval.yaml sets them for every ``estimator=``)
-POSE_KEYS = ("preset", "threshold", "confidence", "yfcc_threshold_px", "f_threshold_px")
+POSE_KEYS = ("preset", "threshold", "confidence", "yfcc_threshold_px", "f_threshold_px", "repeats")
 
 
 def build_pose(cfg: DictConfig) -> PairPose:
@@ -78,8 +78,9 @@ def build_pose(cfg: DictConfig) -> PairPose:
     except (ImportError, TypeError) as err:
         raise ValueError(f"estimator ({target}): {err}") from err
     return PairPose(
-        estimator, spec["preset"], spec["threshold"], spec["confidence"], spec["yfcc_threshold_px"]
-    )
+        estimator, spec["preset"], spec["threshold"], spec["confidence"], spec["yfcc_threshold_px"],
+        spec.get("repeats", 1),
+    )  # fmt: skip
 
 
 def available_pruners() -> list[str]:

@@ -31,6 +31,7 @@ estimator:
   confidence: null
   yfcc_threshold_px: 1.0
   f_threshold_px: 3.0     # ransac_only without intrinsics: fundamental-matrix RANSAC threshold (pixels)
+  repeats: 1              # estimates per pair with seeds seed, seed+1, ...: pose AUC/mAP are their mean (selection)
 label_threshold_px: 5.0   # pose data: inlier if mean point-to-epipolar-line distance < this
 # pruner settings
 ratio:

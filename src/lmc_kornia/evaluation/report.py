@@ -71,7 +71,10 @@ def score_pruners(
                 row["precision"], row["recall"], row["f1"] = prf(kept, np.asarray(rec["labels"]))
             if pose is not None and "R" in rec and calibrated(rec) is not None:
                 t0 = time.perf_counter()
-                row["pose_err"] = pose_error(rec, pose(rec, kept))
+                errs = [pose_error(rec, pose(rec, kept, seed=s)) for s in pose.seeds()]
+                row["pose_err"] = errs[0]
+                if len(errs) > 1:
+                    row["pose_errs"] = errs
                 row["estimator_ms"] = 1000 * (time.perf_counter() - t0)
             out[name]["per_pair"].append(row)
             out[name]["kept_masks"].append(kept)
@@ -88,12 +91,21 @@ def summarize(per_pair: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [p[key] for p in per_pair if key in p]
         if vals:
             row[key] = float(np.mean(vals))
-    errs = [p["pose_err"] for p in per_pair if "pose_err" in p]
+    errs = [p.get("pose_errs", [p["pose_err"]]) for p in per_pair if "pose_err" in p]
     if errs:
-        for t, v in zip((5, 10, 20), pose_auc(errs), strict=True):
-            row[f"auc@{t}"] = v
-        for t, v in zip((5, 10, 20), pose_map(errs), strict=True):
-            row[f"map@{t}"] = v
+        # one error list per estimator seed (estimator.repeats): AUC and mAP are their means
+        runs = (
+            np.array(errs, dtype=np.float64).T
+            if len({len(e) for e in errs}) == 1
+            else np.array([[e[0] for e in errs]])
+        )
+        auc = np.mean([pose_auc(r) for r in runs], axis=0)
+        mean_ap = np.mean([pose_map(r) for r in runs], axis=0)
+        for i, t in enumerate((5, 10, 20)):
+            row[f"auc@{t}"], row[f"map@{t}"] = float(auc[i]), float(mean_ap[i])
+        if len(runs) > 1:
+            row["pose_repeats"] = len(runs)
+            row["auc@10_std"] = float(np.std([pose_auc(r, thresholds=(10,))[0] for r in runs]))
     return row
 
 

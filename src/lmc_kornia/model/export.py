@@ -17,7 +17,6 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from lmc_kornia.graph import graph_laplacian, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.network import LMCNet
 from lmc_kornia.model.side import SIDE_CHANNELS, side_tensor
 
@@ -72,11 +71,7 @@ def graph_inputs(net: LMCNet, xs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         raise ValueError(
             f"the exported network needs more than knn = {c['knn']} correspondences, got {xs.shape[1]}"
         )
-    with torch.no_grad():
-        lap = graph_laplacian(
-            xs, c["knn"], c["sigma"], c["min_weight"], None, c["laplacian"], dtype=solver_dtype(xs.device)
-        )
-        vals, vecs = laplacian_eigenpairs(lap, c["k_e"], method=c["eig_method"])
+    lap, vals, vecs = net.graph(xs)
     dtype = net.predictor.weight.dtype
     return lap.knn_idx, vals.to(dtype), vecs.to(dtype)
 

@@ -21,7 +21,7 @@ from lmc_kornia.checks import (
     check_points,
     masked_fill_rows,
 )
-from lmc_kornia.graph import graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
+from lmc_kornia.graph import GraphLaplacian, graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
 from lmc_kornia.model.layers import ContextNorm, LMCBlock, Smoother
 from lmc_kornia.model.norms import MaskedBatchNorm
 from lmc_kornia.model.ops import Conv1x1, full_precision, widen
@@ -135,13 +135,18 @@ class LMCNet(nn.Module):
 
     def graph_inputs(self, xs: Tensor, mask: Tensor | None = None) -> tuple[Tensor | None, Tensor | None]:
         """Eigenpairs ``(B, k_e)``, ``(B, N, k_e)`` of ``xs``'s graph, as :meth:`forward` computes them."""
+        _, vals, vecs = self.graph(xs, mask)
+        return vals.to(xs.dtype), vecs.to(xs.dtype)
+
+    def graph(self, xs: Tensor, mask: Tensor | None = None) -> tuple[GraphLaplacian, Tensor, Tensor]:
+        """The Laplacian of ``xs``'s graph with this model's settings and its eigenpairs (solver dtype)."""
         c = self.conf
         with torch.no_grad():
             lap = graph_laplacian(
                 xs, c["knn"], c["sigma"], c["min_weight"], mask, c["laplacian"], dtype=solver_dtype(xs.device)
             )
             vals, vecs = laplacian_eigenpairs(lap, c["k_e"], method=c["eig_method"])
-        return vals.to(xs.dtype), vecs.to(xs.dtype)
+        return lap, vals, vecs
 
     def forward(
         self,

@@ -185,6 +185,8 @@ class PairPose:
         estimator: an :data:`Estimator`; preset: ``"sun3d"`` or ``"yfcc"``; threshold,
             confidence: override the preset's (None: the preset's); yfcc_threshold_px: see
             :func:`preset_threshold`.
+        repeats: estimates per pair, with the seeds ``seed, seed + 1, ...`` of an estimator that
+            has a ``seed`` (:meth:`seeds`): a pose AUC averaged over them is less noisy.
     """
 
     def __init__(
@@ -194,17 +196,42 @@ class PairPose:
         threshold: float | None = None,
         confidence: float | None = None,
         yfcc_threshold_px: float = 1.0,
+        repeats: int = 1,
     ) -> None:
         if preset not in PRESETS:
             raise ValueError(f"estimator preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        self.estimator, self.preset = estimator, preset
+        if int(repeats) < 1:
+            raise ValueError(f"estimator.repeats must be >= 1, got {repeats}")
+        if int(repeats) > 1 and getattr(estimator, "seed", None) is None:
+            raise ValueError(
+                f"estimator.repeats={repeats} needs an estimator with a seed (estimator=ransac|usac_magsac "
+                f"with estimator.seed set); {type(estimator).__name__} has none"
+            )
+        self.estimator, self.preset, self.repeats = estimator, preset, int(repeats)
         self.threshold, self.confidence, self.yfcc_threshold_px = threshold, confidence, yfcc_threshold_px
 
-    def __call__(self, rec: dict[str, Any], kept: np.ndarray | None = None) -> dict[str, Any] | None:
-        """The estimate, or None for a record without intrinsics."""
+    def seeds(self) -> list[int | None]:
+        """The estimator seed of each repeat (``[None]``: one estimate with the estimator as it is)."""
+        if self.repeats == 1:
+            return [None]
+        base = int(self.estimator.seed)  # type: ignore[attr-defined]
+        return list(range(base, base + self.repeats))
+
+    def __call__(
+        self, rec: dict[str, Any], kept: np.ndarray | None = None, seed: int | None = None
+    ) -> dict[str, Any] | None:
+        """The estimate (with the estimator's ``seed`` set to ``seed`` for it), or None for a record
+        without intrinsics."""
         cal = calibrated(rec)
         if cal is None:
             return None
+        if seed is not None:
+            own = self.estimator.seed  # type: ignore[attr-defined]
+            self.estimator.seed = seed  # type: ignore[attr-defined]
+            try:
+                return self(rec, kept)
+            finally:
+                self.estimator.seed = own  # type: ignore[attr-defined]
         thr, conf = preset_threshold(
             self.preset, rec.get("K0"), rec.get("K1"), rec.get("hw0"), rec.get("hw1"), self.yfcc_threshold_px
         )

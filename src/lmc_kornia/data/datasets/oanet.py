@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 
 from lmc_kornia.data.datasets.sources import putative_record, single
 from lmc_kornia.data.pipeline.base import SplitDataModule
+from lmc_kornia.data.pipeline.cache import LazyFile
 from lmc_kornia.data.pipeline.stream import Draw, item_index
 from lmc_kornia.twoview.geometry import (
     epipolar_labels,
@@ -38,7 +39,7 @@ OANET_GROUPS = ("xs", "ys", "Rs", "ts")
 LABEL_RULES = ("oanet", "reference")
 
 
-class OANetPairs(Dataset):
+class OANetPairs(LazyFile, Dataset):
     """Pairs of one OANet dump file, read lazily (the file is opened once per worker process).
 
     Args:
@@ -79,11 +80,6 @@ class OANetPairs(Dataset):
 
     def __len__(self) -> int:
         return len(self.keys)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        state["_file"] = None  # h5py handles do not cross processes: each worker opens its own
-        return state
 
     def _read(self, group: str, key: str) -> np.ndarray:
         if self._file is None:

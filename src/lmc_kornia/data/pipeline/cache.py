@@ -26,6 +26,16 @@ def _json(value: Any) -> Any:
     return json.loads(json.dumps(value, sort_keys=True, default=str))
 
 
+class LazyFile:
+    """A dataset whose HDF5 handle ``_file`` is opened on first read in each process: pickled (to a
+    DataLoader worker) without it, since h5py handles do not cross processes."""
+
+    _file: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_file": None}
+
+
 def read_cache(path: str | Path) -> h5py.File:
     """Open a cache read-only; FileNotFoundError or ValueError (unreadable, another schema) name it."""
     path = Path(path)

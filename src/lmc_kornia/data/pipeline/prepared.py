@@ -15,7 +15,7 @@ import numpy as np
 from torch.utils.data import DataLoader, Dataset
 
 from lmc_kornia.data.pipeline.base import SplitDataModule
-from lmc_kornia.data.pipeline.cache import cache_normalization, read_cache
+from lmc_kornia.data.pipeline.cache import LazyFile, cache_normalization, read_cache
 from lmc_kornia.data.pipeline.collate import pad_collate
 from lmc_kornia.data.pipeline.mix import InlierMix
 from lmc_kornia.data.pipeline.stream import ConcatPairs, Draw, item_index
@@ -26,7 +26,7 @@ ROW_KEYS = ("labels", "pixels", "xs", "image_feats", "geom_feats", "ratio", "mut
 REQUIRED = {"pixels": 2, "labels": 1, "image_feats": 2, "geom_feats": 2, "hw0": 1, "hw1": 1}
 
 
-class PreparedPairs(Dataset):
+class PreparedPairs(LazyFile, Dataset):
     """Pairs of a prepared cache (opened lazily, once per worker).
 
     Args:
@@ -83,11 +83,6 @@ class PreparedPairs(Dataset):
 
     def __len__(self) -> int:
         return len(self.names)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        state["_file"] = None  # h5py handles do not cross processes: each worker opens its own
-        return state
 
     def __getitem__(self, i: int | Draw) -> dict[str, Any]:
         if self._file is None:
