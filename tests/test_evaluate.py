@@ -429,6 +429,26 @@ def test_estimator_repeats_average_the_pose_auc_over_seeds():
     assert build_pose_repeats(["estimator.repeats=4"]) == 4
 
 
+def test_opencv_estimator_seeds_are_different_draws_of_ransac():
+    """OpenCV's RANSAC seeds its own generator alike on every call (cv2.setRNGSeed does not reach it):
+    seed 0 is the matches as given, a seed s > 0 their permutation s, so repeats are real draws."""
+    import cv2
+
+    from lmc_kornia.twoview.estimators import OpenCVEstimator
+
+    rng = np.random.default_rng(0)
+    x0 = rng.uniform(-0.5, 0.5, (300, 2))
+    x1 = x0 + [0.05, 0.0] + rng.normal(0, 2e-3, (300, 2))
+    x1[:150] = rng.uniform(-0.5, 0.5, (150, 2))  # the first half outliers
+    cv2.setRNGSeed(123)
+    plain = OpenCVEstimator(seed=None)(x0, x1)
+    np.testing.assert_array_equal(OpenCVEstimator(seed=0)(x0, x1)["R"], plain["R"])
+    draws = [OpenCVEstimator(seed=s)(x0, x1) for s in (1, 2, 3)]
+    assert len({d["R"].tobytes() for d in draws}) > 1  # not one estimate three times
+    for d in (plain, *draws):  # inliers in the caller's order: the second half
+        assert d["success"] and d["inliers"][150:].sum() > 70 and d["inliers"][:150].sum() < 10
+
+
 def build_pose_repeats(overrides):
     from lmc_kornia.cli.evaluate import build_pose
 

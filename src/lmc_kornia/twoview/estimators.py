@@ -43,9 +43,10 @@ class OpenCVEstimator:
         method: ``"ransac"`` or ``"usac_magsac"``.
         threshold: inlier threshold in normalised coordinates (a call may override it);
         confidence, max_iters: of the RANSAC loop.
-        seed: OpenCV's random generator is reset to it before every estimate, so that a pair's
-            estimate does not depend on the estimates made before it (by other pruners, other
-            pairs); None: OpenCV's generator runs on.
+        seed: OpenCV's RANSAC samples with a generator of its own, seeded alike on every call (an
+            estimate is a function of its input); a seed ``s > 0`` hands it the matches in the
+            order of permutation ``s`` instead, a different draw of the same estimator (0 or
+            None: as given). :class:`PairPose` ``repeats`` averages over such draws.
 
     Example:
         >>> est = OpenCVEstimator("ransac", threshold=1e-3)
@@ -78,8 +79,9 @@ class OpenCVEstimator:
         x0, x1 = np.ascontiguousarray(x0, np.float64), np.ascontiguousarray(x1, np.float64)
         thr = self.threshold if threshold is None else threshold
         prob = self.confidence if confidence is None else confidence
-        if self.seed is not None:
-            cv2.setRNGSeed(self.seed)
+        order = np.random.default_rng(self.seed).permutation(n) if self.seed else None
+        if order is not None:
+            x0, x1 = x0[order], x1[order]
         try:
             E, inl = cv2.findEssentialMat(
                 x0, x1, np.eye(3), method=self.METHODS[self.method], prob=prob,
@@ -96,7 +98,10 @@ class OpenCVEstimator:
             if best is None or good > best[0]:
                 best = (int(good), R, t.ravel())
         assert best is not None
-        return {"success": True, "R": best[1], "t": best[2], "inliers": inl.ravel() > 0}
+        inliers = inl.ravel() > 0
+        if order is not None:
+            inliers = inliers[np.argsort(order)]  # back in the caller's order
+        return {"success": True, "R": best[1], "t": best[2], "inliers": inliers}
 
 
 class PoselibEstimator:

@@ -3,4 +3,4 @@
 _target_: lmc_kornia.twoview.estimators.OpenCVEstimator
 method: ransac            # ransac | usac_magsac (OpenCV's flag)
 max_iters: 10000
-seed: 0                   # OpenCV's RNG reset before every estimate (null: not)
+seed: 0                   # s > 0: the matches in permutation s's order, another RANSAC draw (0: as given)
