@@ -164,7 +164,8 @@ def test_prose_is_at_most_a_fifth_of_the_package(tmp_path):
     spec.loader.exec_module(prose_share)
     rows = [prose_share.prose_lines(p) for p in sorted(PACKAGE.rglob("*.py"))]
     prose, total = sum(r[0] for r in rows), sum(r[1] for r in rows)
-    assert prose / total <= 0.20, f"{prose} of {total} non-blank lines of src/ are prose ({prose / total:.1%})"
+    share = f"{prose} of {total} non-blank src/ lines are prose ({prose / total:.1%})"
+    assert prose / total <= 0.20, share
     # the measure itself: a docstring and a comment line count, code does not
     sample = tmp_path / "sample.py"
     sample.write_text('"""One.\n\nTwo."""\n\n# a comment\nx = 1  # trailing: code\n')
