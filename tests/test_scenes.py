@@ -262,6 +262,15 @@ def test_training_draws_of_a_real_cache_span_the_inlier_ratios(data_dir, tmp_pat
     loader = iter(dm.train_dataloader())
     caps = [next(loader)["xs"].shape[1] for _ in range(8)]
     assert all(c <= 300 for c in caps) and len(set(caps)) > 1  # a cap in [100, 300] drawn per batch
+    # the validation inputs do not depend on the run's seed, only on data.val_seed
+    regimes = [
+        [ds_val[i]["regime"] for i in range(len(ds_val))]
+        for ds_val in (
+            PreparedDataModule(train=str(out), val=str(out), mix={}, num_workers=0, **kw).dataset("val")
+            for kw in ({"seed": 0}, {"seed": 1}, {"seed": 0, "val_seed": 1})
+        )
+    ]
+    assert regimes[0] == regimes[1] and regimes[0] != regimes[2]
 
 
 @pytest.mark.realdata

@@ -10,6 +10,7 @@ max_rows: [256, 1024]     # a random subset of at most this many matches per pai
 mix: {}                   # inputs at every inlier ratio (lmc_kornia.data.pipeline.mix.InlierMix; null: raw putatives)
 synthetic: null           # e.g. {size: 2000, mode: static, n_range: [256, 1024]} mixed into training
 seed: ${oc.select:seed,0}
+val_seed: 0               # regimes of the val/test pairs: the same inputs whatever the run's seed
 # eigenpairs of training batches computed in the data workers, with the model's graph settings
 eig:
   k_e: ${oc.select:model.k_e,32}

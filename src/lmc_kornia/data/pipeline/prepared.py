@@ -174,6 +174,8 @@ class PreparedDataModule(SplitDataModule):
             pairs (None: every putative, as prepared).
         eig: eigenpair settings (see :func:`~lmc_kornia.data.pad_collate`): computed in the
             data workers for training batches.
+        val_seed: of the validation and test pairs' regimes: fixed apart from ``seed``, so that
+            runs with any seed are validated on the same inputs.
 
     Raises:
         ValueError: when the caches do not share one coordinate normalisation.
@@ -192,8 +194,10 @@ class PreparedDataModule(SplitDataModule):
         seed: int = 0,
         mix: dict[str, Any] | None = None,
         eig: dict[str, Any] | None = None,
+        val_seed: int = 0,
     ) -> None:
         super().__init__(batch_size, num_workers, seed)
+        self.val_seed = val_seed
         self.max_rows = _rows_range(max_rows)
         if train is None and val is None and test is None:
             raise ValueError("data=pairs|detrac|scenes needs data.train / data.val / data.test cache paths")
@@ -221,7 +225,7 @@ class PreparedDataModule(SplitDataModule):
         if path is None:
             raise ValueError(f"no {split} cache given (data.{split}=...)")
         if split != "train":
-            return PreparedPairs(path, self.features, mix=self.mix, mix_seed=self.seed)
+            return PreparedPairs(path, self.features, mix=self.mix, mix_seed=self.val_seed)
         parts: list[Dataset] = [PreparedPairs(p, self.features, self.max_rows, mix=self.mix) for p in path]
         if self.synthetic:
             from lmc_kornia.data.datasets.synthetic import SyntheticConfig
