@@ -23,9 +23,9 @@ from lmc_kornia.model import LMCNet
 from lmc_kornia.model.export import export_inputs_of
 from lmc_kornia.model.normalization import NORMALIZATIONS, normalize_pixels
 from lmc_kornia.model.side import (
-    LOGIT_CLIP,
     PREFILTERED_LOGIT,
     SIDE_CHANNELS,
+    inlier_probabilities,
     prefilter_mask,
     resolve_prefilter,
     side_tensor,
@@ -318,8 +318,8 @@ class LMCRefiner(nn.Module):
         return export_inputs_of(self, data)
 
     def probabilities(self, logits: Tensor) -> Tensor:
-        """``sigmoid`` of the logits clipped at ±10 (the reference's clipping)."""
-        return torch.sigmoid(logits.clamp(-LOGIT_CLIP, LOGIT_CLIP))
+        """:func:`~lmc_kornia.model.side.inlier_probabilities` of the logits (clipped at ±10)."""
+        return inlier_probabilities(logits)
 
     def forward(self, data: dict[str, Any]) -> dict[str, Any]:
         """Score a kornia matcher's flat output.

@@ -99,6 +99,11 @@ LOGIT_CLIP = 10.0
 PREFILTERED_LOGIT = -LOGIT_CLIP
 
 
+def inlier_probabilities(logits: Tensor) -> Tensor:
+    """``sigmoid`` of the logits clipped at ±:data:`LOGIT_CLIP` (the reference's clipping), any shape."""
+    return torch.sigmoid(logits.clamp(-LOGIT_CLIP, LOGIT_CLIP))
+
+
 def resolve_prefilter(prefilter: str, side_info: Sequence[str]) -> str:
     """``"none"`` or ``"mutual"``: ``prefilter`` with ``"auto"`` resolved for a weight's ``side_info``."""
     if prefilter not in PREFILTERS:

@@ -21,7 +21,7 @@ from torch import Tensor
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
-from lmc_kornia.model.side import LOGIT_CLIP, side_tensor
+from lmc_kornia.model.side import inlier_probabilities, side_tensor
 from lmc_kornia.training.losses import balanced_bce, distillation_loss, geometric_loss
 from lmc_kornia.twoview.epipolar import pose_from_weights
 from lmc_kornia.twoview.metrics import PairF1, PoseAUC
@@ -190,7 +190,7 @@ class LMCLightningModule(L.LightningModule):
         self.log(f"{stage}/loss", loss, batch_size=bs, prog_bar=stage == "train", sync_dist=stage != "train")
         self.log(f"{stage}/loss_cls", loss_cls, batch_size=bs, sync_dist=stage != "train")
         self.log(f"{stage}/loss_geom", loss_geom, batch_size=bs, sync_dist=stage != "train")
-        probs = torch.sigmoid(logits.detach().clamp(-LOGIT_CLIP, LOGIT_CLIP))
+        probs = inlier_probabilities(logits.detach())
         self.pair_f1[stage + "_"].update(probs, labels, mask)
         if stage != "train":
             self._eval_extras(batch, logits.detach(), stage)

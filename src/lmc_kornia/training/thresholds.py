@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from lmc_kornia.model.side import LOGIT_CLIP
+from lmc_kornia.model.side import inlier_probabilities
 from lmc_kornia.training.module import THRESHOLD_GRID, LMCLightningModule
 from lmc_kornia.twoview.metrics import PairF1
 
@@ -32,7 +32,7 @@ def tune_threshold(
     with torch.no_grad():
         for batch in loader:
             batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            probs = torch.sigmoid(module(batch).clamp(-LOGIT_CLIP, LOGIT_CLIP))
+            probs = inlier_probabilities(module(batch))
             metric.update(probs.cpu(), batch["labels"].cpu(), batch["mask"].cpu())
     f1 = metric.compute()["f1"].tolist()
     mean = {str(float(t)): float(v) for t, v in zip(metric.grid, f1, strict=True)}
