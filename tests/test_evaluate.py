@@ -386,10 +386,11 @@ class _SeededPose:
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
 
-    def __call__(self, x0, x1, threshold=None, confidence=None):
+    def __call__(self, x0, x1, threshold=None, confidence=None, seed=None):
         import cv2
 
-        R = cv2.Rodrigues(np.array([0.0, 0.0, np.deg2rad(self.seed)]))[0]
+        seed = self.seed if seed is None else seed
+        R = cv2.Rodrigues(np.array([0.0, 0.0, np.deg2rad(seed)]))[0]
         return {"success": True, "R": R, "t": np.array([1.0, 0, 0]), "inliers": np.ones(len(x0), bool)}
 
 

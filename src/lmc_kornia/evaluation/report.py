@@ -93,19 +93,15 @@ def summarize(per_pair: list[dict[str, Any]]) -> dict[str, Any]:
             row[key] = float(np.mean(vals))
     errs = [p.get("pose_errs", [p["pose_err"]]) for p in per_pair if "pose_err" in p]
     if errs:
-        # one error list per estimator seed (estimator.repeats): AUC and mAP are their means
-        runs = (
-            np.array(errs, dtype=np.float64).T
-            if len({len(e) for e in errs}) == 1
-            else np.array([[e[0] for e in errs]])
-        )
-        auc = np.mean([pose_auc(r) for r in runs], axis=0)
+        # one error list per RANSAC draw (estimator.repeats): AUC and mAP are their means
+        runs = np.array(errs, dtype=np.float64).T
+        auc = np.array([pose_auc(r) for r in runs])  # (draws, thresholds 5, 10, 20)
         mean_ap = np.mean([pose_map(r) for r in runs], axis=0)
         for i, t in enumerate((5, 10, 20)):
-            row[f"auc@{t}"], row[f"map@{t}"] = float(auc[i]), float(mean_ap[i])
+            row[f"auc@{t}"], row[f"map@{t}"] = float(auc[:, i].mean()), float(mean_ap[i])
         if len(runs) > 1:
             row["pose_repeats"] = len(runs)
-            row["auc@10_std"] = float(np.std([pose_auc(r, thresholds=(10,))[0] for r in runs]))
+            row["auc@10_std"] = float(auc[:, 1].std())
     return row
 
 

@@ -29,7 +29,8 @@ def failed(n: int) -> dict[str, Any]:
 
 class Estimator(Protocol):
     """``(x0, x1, threshold=None, confidence=None) -> {"success", "R", "t", "inliers"}`` (see the
-    module docstring; None: the estimator's own setting)."""
+    module docstring; None: the estimator's own setting). A seeded estimator (a ``seed``
+    attribute) also takes ``seed=`` per call: :class:`PairPose` ``repeats``."""
 
     def __call__(
         self, x0: np.ndarray, x1: np.ndarray, threshold: float | None = None, confidence: float | None = None
@@ -46,7 +47,8 @@ class OpenCVEstimator:
         seed: OpenCV's RANSAC samples with a generator of its own, seeded alike on every call (an
             estimate is a function of its input); a seed ``s > 0`` hands it the matches in the
             order of permutation ``s`` instead, a different draw of the same estimator (0 or
-            None: as given). :class:`PairPose` ``repeats`` averages over such draws.
+            None: as given; a call may override it). :class:`PairPose` ``repeats`` averages over
+            such draws.
 
     Example:
         >>> est = OpenCVEstimator("ransac", threshold=1e-3)
@@ -71,7 +73,12 @@ class OpenCVEstimator:
         self.max_iters, self.seed = max_iters, seed
 
     def __call__(
-        self, x0: np.ndarray, x1: np.ndarray, threshold: float | None = None, confidence: float | None = None
+        self,
+        x0: np.ndarray,
+        x1: np.ndarray,
+        threshold: float | None = None,
+        confidence: float | None = None,
+        seed: int | None = None,
     ) -> dict[str, Any]:
         n = len(x0)
         if n < 5:
@@ -79,7 +86,8 @@ class OpenCVEstimator:
         x0, x1 = np.ascontiguousarray(x0, np.float64), np.ascontiguousarray(x1, np.float64)
         thr = self.threshold if threshold is None else threshold
         prob = self.confidence if confidence is None else confidence
-        order = np.random.default_rng(self.seed).permutation(n) if self.seed else None
+        seed = self.seed if seed is None else seed
+        order = np.random.default_rng(seed).permutation(n) if seed else None
         if order is not None:
             x0, x1 = x0[order], x1[order]
         try:
@@ -225,18 +233,11 @@ class PairPose:
     def __call__(
         self, rec: dict[str, Any], kept: np.ndarray | None = None, seed: int | None = None
     ) -> dict[str, Any] | None:
-        """The estimate (with the estimator's ``seed`` set to ``seed`` for it), or None for a record
-        without intrinsics."""
+        """The estimate (``seed``: that draw of a seeded estimator), or None for a record without
+        intrinsics."""
         cal = calibrated(rec)
         if cal is None:
             return None
-        if seed is not None:
-            own = self.estimator.seed  # type: ignore[attr-defined]
-            self.estimator.seed = seed  # type: ignore[attr-defined]
-            try:
-                return self(rec, kept)
-            finally:
-                self.estimator.seed = own  # type: ignore[attr-defined]
         thr, conf = preset_threshold(
             self.preset, rec.get("K0"), rec.get("K1"), rec.get("hw0"), rec.get("hw1"), self.yfcc_threshold_px
         )
@@ -245,4 +246,5 @@ class PairPose:
         x0, x1 = cal
         if kept is not None:
             x0, x1 = x0[kept], x1[kept]
-        return self.estimator(x0, x1, threshold=thr, confidence=conf)
+        draw = {} if seed is None else {"seed": seed}
+        return self.estimator(x0, x1, threshold=thr, confidence=conf, **draw)
