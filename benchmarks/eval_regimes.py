@@ -114,19 +114,10 @@ def main() -> None:
             if cached:
                 base.remove("adalam")  # caches keep no keypoint orientations or scales
             tag = f"{name}_{regime}{suffix}"
-            res = {
-                p: _metrics(r)
-                for p, r in (
-                    {}
-                    if args.weights_only
-                    else _run(
-                        tag,
-                        [*inp, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"],
-                        runs,
-                        args.reuse,
-                    )
-                ).items()
-            }
+            res = {}
+            if not args.weights_only:
+                overrides = [*inp, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"]
+                res = {p: _metrics(r) for p, r in _run(tag, overrides, runs, args.reuse).items()}
             for spec in args.weights:
                 w, _, pre = spec.partition("@")
                 label = Path(w).stem + (f"@{pre}" if pre else "")
