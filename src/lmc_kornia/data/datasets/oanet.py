@@ -76,15 +76,15 @@ class OANetPairs(LazyFile, Dataset):
                 missing = set(self.keys) - set(f[g].keys())
                 if missing:
                     raise KeyError(f"{self.path}: group {g!r} lacks pairs {sorted(missing)[:5]}")
-        self._file: h5py.File | None = None
 
     def __len__(self) -> int:
         return len(self.keys)
 
+    def _open(self) -> h5py.File:
+        return h5py.File(self.path, "r")  # an OANet dump, not a prepared cache
+
     def _read(self, group: str, key: str) -> np.ndarray:
-        if self._file is None:
-            self._file = h5py.File(self.path, "r")
-        return np.asarray(self._file[group][key], dtype=np.float64)
+        return np.asarray(self.file[group][key], dtype=np.float64)
 
     def __getitem__(self, i: int | Draw) -> dict[str, Any]:
         key = self.keys[item_index(i)]

@@ -27,10 +27,21 @@ def _json(value: Any) -> Any:
 
 
 class LazyFile:
-    """A dataset whose HDF5 handle ``_file`` is opened on first read in each process: pickled (to a
-    DataLoader worker) without it, since h5py handles do not cross processes."""
+    """A dataset over the HDF5 file ``path`` whose handle (:attr:`file`) is opened on first read in
+    each process: pickled (to a DataLoader worker) without it, since h5py handles do not cross
+    processes. :meth:`_open` opens a prepared cache (:func:`read_cache`); others override it."""
 
+    path: Path
     _file: Any = None
+
+    def _open(self) -> h5py.File:
+        return read_cache(self.path)
+
+    @property
+    def file(self) -> h5py.File:
+        if self._file is None:
+            self._file = self._open()
+        return self._file
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_file": None}

@@ -79,16 +79,13 @@ class PreparedPairs(LazyFile, Dataset):
                         f"{self.path}: pairs/{name}/pixels must be (n, 4), got {g['pixels'].shape}"
                     )
         self.features = features
-        self._file: Any = None
 
     def __len__(self) -> int:
         return len(self.names)
 
     def __getitem__(self, i: int | Draw) -> dict[str, Any]:
-        if self._file is None:
-            self._file = read_cache(self.path)
         name = self.names[item_index(i)]
-        g = self._file["pairs"][name]
+        g = self.file["pairs"][name]
         px = np.asarray(g["pixels"], dtype=np.float64)
         item: dict[str, Any] = {
             "labels": np.asarray(g["labels"], dtype=np.float32),
