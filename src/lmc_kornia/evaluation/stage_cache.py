@@ -22,7 +22,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import cv2
 import h5py
 import numpy as np
 import torch
@@ -123,19 +122,14 @@ class StageCache:
         def compute() -> dict[str, np.ndarray]:
             img = read_gray(path)
             hw = np.array(img.shape[:2], dtype=np.float64)
-            scale = 1.0
-            if self.features.get("resize_max") and max(img.shape) > self.features["resize_max"]:
-                scale = self.features["resize_max"] / max(img.shape)
-                img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
             attr = detect(
                 img,
                 self.features["detector"],
                 self.features["num_features"],
                 self.features["contrast_threshold"],
                 self.features.get("weights"),
+                self.features.get("resize_max"),
             )
-            attr["xy"] = (attr["xy"] + 0.5) / scale - 0.5 if scale != 1.0 else attr["xy"]
-            attr["size"] = attr["size"] / scale
             return {**{k: v.numpy() for k, v in attr.items()}, "hw": hw}
 
         key = hashlib.sha1(path.read_bytes()).hexdigest()
