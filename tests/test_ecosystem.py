@@ -583,3 +583,42 @@ def test_evaluate_scores_pruners_after_disk_and_lightglue_with_its_confidences(d
     assert loose["none"]["kept"] > res["none"]["kept"]
     with pytest.raises(ValueError, match="needs features=disk"):
         evaluate(eval_cfg([*base[:2], "matching.matcher=lightglue", f"output_dir={tmp_path / 'c'}"]))
+    with pytest.raises(ValueError, match="features.matcher=lightglue is prepare's setting; evaluate matches"):
+        evaluate(eval_cfg([*base[:2], "features=disk_lightglue", f"output_dir={tmp_path / 'd'}"]))
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_prepare_keeps_lightglues_matches_with_their_scores_for_training(data_dir, tmp_path, compose):
+    # #25 item 3: DISK + LightGlue training putatives; a mix threshold keeps what LightGlue keeps
+    from lmc_kornia.cli.prepare import prepare
+    from lmc_kornia.data.pipeline.mix import InlierMix
+    from lmc_kornia.data.pipeline.prepared import PreparedPairs
+
+    _scm_weights()
+    out = tmp_path / "lg.h5"
+    cfg = compose(
+        "prepare",
+        [
+            "source=scenes",
+            f"root={data_dir / 'train_scenes'}",
+            "scenes=[pt_st_pauls_cathedral]",
+            "features=disk_lightglue",
+            "features.num_features=512",
+            "features.resize_max=480",
+            "max_pairs=2",
+            f"output={out}",
+            "progress=false",
+        ],
+    )
+    prepare(cfg)
+    ds = PreparedPairs(out)
+    item = ds[0]
+    scores = item["match_scores"]
+    assert len(scores) > 50 and scores.min() > 0.01 and scores.max() <= 1.0
+    assert {"ratio", "mutual"} <= set(item)  # the DISK descriptors' cues are kept too
+    strict = PreparedPairs(out, mix=InlierMix(lightglue_range=(0.1, 0.1)))[0]
+    assert strict["regime"] == "lightglue"
+    assert np.array_equal(strict["pixels"], item["pixels"][scores > 0.1]) and len(strict["pixels"]) < len(
+        scores
+    )

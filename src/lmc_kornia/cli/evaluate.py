@@ -175,10 +175,16 @@ def check_config(cfg: DictConfig) -> None:
             raise ValueError(
                 f"matching.matcher must be one of {list(MATCHERS)}, got {cfg.matching.matcher!r}"
             )
+        wanted = cfg.features.get("matcher")  # features=disk_lightglue: prepare's one-group choice
+        if wanted is not None and wanted != cfg.matching.matcher:
+            raise ValueError(
+                f"features.matcher={wanted} is prepare's setting; evaluate matches with "
+                f"matching.matcher={wanted} (got matching.matcher={cfg.matching.matcher!r})"
+            )
         if cfg.matching.matcher == "lightglue" and cfg.features.detector != "disk":
             raise ValueError(
-                "matching.matcher=lightglue is DISK's LightGlue: it needs features=disk "
-                f"(features.weights=<disk-depth-save.pth>), got features.detector={cfg.features.detector!r}"
+                "matching.matcher=lightglue is DISK's LightGlue: it needs features=disk, "
+                f"got features.detector={cfg.features.detector!r}"
             )
     out = Path(cfg.output_dir)
     try:

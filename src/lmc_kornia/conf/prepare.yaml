@@ -2,7 +2,7 @@
 # source=<name> picks conf/source/<name>.yaml (its options: `python -m lmc_kornia.prepare source=<name> --cfg job`)
 defaults:
   - source: detrac
-  - features: sift        # local features (sift | kornia_sift | disk); putatives: the plain nearest neighbour
+  - features: sift        # local features (sift | kornia_sift | disk); putatives: the plain nearest neighbour (disk_lightglue: LightGlue's)
   - hydra: default
   - _self_
 

@@ -2,8 +2,9 @@
 
 A scene is a folder with ``images/`` and ``cameras.json`` = ``{image: {"K": 3x3, "T_cw": 4x4}}``
 (world-to-camera, OpenCV axes). Candidate pairs are matched as a user's images are (SIFT + nearest
-neighbour), labelled by the ground-truth epipolar geometry (+1 below ``label_threshold_px``) and
-kept by :class:`PairSelection` (rotation range, inlier count and share, parallax; data/README.md).
+neighbour; ``features=disk_lightglue``: DISK + LightGlue, its ``match_scores`` stored), labelled by
+the ground-truth epipolar geometry (+1 below ``label_threshold_px``) and kept by
+:class:`PairSelection` (rotation range, inlier count and share, parallax; data/README.md).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import torch
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.geometry import epipolar_labels, pixels_to_camera
 from lmc_kornia.twoview.io import read_gray
-from lmc_kornia.twoview.matching import match_attributes, putatives
+from lmc_kornia.twoview.matching import lightglue_matches, match_attributes, putatives
 
 
 @dataclass
@@ -211,11 +212,12 @@ def _features(
     """Keypoints of one image and its size ``(H, W)``, kept in a small per-process cache (an
     image is in many pairs). With distortion coefficients the keypoints are undistorted onto
     the pinhole ``K``."""
-    key = (str(path), conf.get("detector"), conf.get("num_features"), conf.get("contrast_threshold"))
+    names = ("detector", "num_features", "contrast_threshold", "weights", "resize_max")
+    key = (str(path), *(conf.get(k) for k in names))
     if key in _FEATURES:
         _FEATURES.move_to_end(key)
         return _FEATURES[key]
-    kw = {k: conf[k] for k in ("detector", "num_features", "contrast_threshold", "weights") if k in conf}
+    kw = {k: conf[k] for k in names if k in conf}
     img = read_gray(path)
     attr = detect(img, **kw)
     if dist is not None and len(dist) and len(attr["xy"]):
@@ -235,7 +237,12 @@ def match_pair(
     """The cache record of one candidate pair, or None and why it is not kept."""
     f0, hw0 = _features(scene.image_dir / a, scene.dist.get(a), scene.K[a], conf)
     f1, hw1 = _features(scene.image_dir / b, scene.dist.get(b), scene.K[b], conf)
-    put = putatives(f0, f1, match_attributes(f0, f1, "nn"))
+    if conf.get("matcher", "nn") == "lightglue":
+        threshold = conf.get("filter_threshold", 0.1)
+        m = lightglue_matches(f0, f1, hw0, hw1, threshold, conf.get("lightglue_weights"))
+    else:
+        m = match_attributes(f0, f1, conf.get("matcher", "nn"), conf.get("ratio", 0.8))
+    put = putatives(f0, f1, m)
     R, t = relative_pose(scene.T_cw[a], scene.T_cw[b])
     K0, K1 = scene.K[a], scene.K[b]
     px = put["pixels"].astype(np.float64)
