@@ -248,3 +248,113 @@ def test_lmc_matcher_matches_as_kornia_with_one_distance_matrix_for_matching_and
     _, idxs = matcher(d1, d2, lafs1, lafs2, hw1=(480, 640), hw2=(480, 640))
     _, ref = KF.DescriptorMatcher(mode, 0.95)(d1, d2)
     assert len(ref) > 0 and torch.equal(idxs, ref)
+
+
+def _item(n, seed, **cues):
+    xs, labels = coherent_motion(n, 0.5, seed)
+    return {"xs": xs[0].numpy(), "labels": labels[0].numpy() * 2.0 - 1, **cues}
+
+
+def test_a_batch_mixing_descriptor_and_learned_matches_feeds_each_pair_its_own_channels():
+    from lmc_kornia.data import pad_collate
+    from lmc_kornia.model.side import batch_side
+
+    sift = _item(40, 1, ratio=np.full(40, 0.5), mutual=np.ones(40))
+    # LightGlue's matches: its scores, and the DISK descriptors' ratio and mutual flag too
+    lg = _item(30, 2, ratio=np.full(30, 0.7), mutual=np.zeros(30), match_scores=np.full(30, 0.9))
+    batch = pad_collate([sift, lg])
+    assert batch["match_scores_given"].tolist() == [False, True] and batch["ratio_given"].all()
+    s = batch_side(["ratio", "mutual", "match_scores"], batch)  # values then present flags
+    assert s[0, :40, 3:].tolist() == [[1.0, 1.0, 0.0]] * 40 and float(s[0, 40:].abs().sum()) == 0
+    assert s[1, :30, 3:].tolist() == [[0.0, 0.0, 1.0]] * 30  # the learned matcher's scores alone
+    assert torch.allclose(s[1, :30, :3], torch.tensor([0.0, 0.0, 0.9]))
+    assert float(s[1, 30:].abs().sum()) == 0
+    d = batch_side(["ratio", "mutual"], batch)  # a descriptor-cue weight reads LightGlue's cues
+    assert torch.allclose(d[1, :30], torch.tensor([0.7, 0.0, 1.0, 1.0]))
+    # a pair that carries none of a weight's channels is refused, naming them
+    with pytest.raises(ValueError, match="needs match_scores .* got none"):
+        batch_side(["match_scores"], batch)
+
+
+def test_side_tensor_rows_check_every_pair_of_the_batch():
+    like = torch.zeros(2, 5, 4)
+    given = {"ratio": torch.rand(2, 5), "mutual": torch.ones(2, 5)}
+    rows = {"ratio": torch.tensor([True, False]), "mutual": torch.tensor([True, True])}
+    with pytest.raises(ValueError, match="missing: ratio="):
+        side_tensor(["ratio", "mutual"], given, like, rows=rows)
+    full = side_tensor(["ratio", "mutual"], given, like)
+    assert torch.equal(side_tensor(["ratio", "mutual"], given, like, rows={}), full)
+
+
+def test_the_lightglue_regime_keeps_what_lightglue_keeps_at_a_drawn_filter_threshold():
+    from lmc_kornia.data.pipeline.mix import InlierMix
+
+    scores = np.linspace(0.0, 1.0, 101)
+    labels = np.where(scores > 0.3, 1.0, -1.0)
+    keep, mode = InlierMix(lightglue_range=(0.1, 0.1)).select(
+        np.random.default_rng(0), labels, np.full(101, 0.5), np.ones(101), scores
+    )
+    assert mode == "lightglue" and np.array_equal(keep, np.flatnonzero(scores > 0.1))
+    drawn = {
+        len(InlierMix().select(np.random.default_rng(s), labels, None, None, scores)[0]) for s in range(20)
+    }
+    assert len(drawn) > 5 and max(drawn) <= 99 and min(drawn) >= 49  # thresholds in [0.01, 0.5]
+    with pytest.raises(ValueError, match="lightglue_range"):
+        InlierMix(lightglue_range=(0.5, 0.2))
+
+
+def test_the_evaluation_pruner_gives_a_learned_matcher_weight_the_scores_alone(tmp_path):
+    from lmc_kornia.twoview.pruners import LMCNetPruner
+
+    torch.manual_seed(0)
+    path = LMCRefiner(side_info=["ratio", "mutual", "match_scores"], **SMALL).save_pretrained(
+        tmp_path / "w.pt"
+    )
+    pruner = LMCNetPruner(str(path), threshold=0.5, prefilter="none")
+    xs, _ = coherent_motion(120, 0.5, 3, torch.float64)
+    rng = np.random.default_rng(0)
+    scores, ratio = rng.uniform(0, 1, 120), rng.uniform(0, 1, 120)
+    rec = {"xs": xs[0].numpy(), "norm": "intrinsics", "ratio": ratio, "mutual": np.ones(120, bool)}
+    both = pruner({**rec, "match_scores": scores})  # LightGlue's records carry all three
+    with torch.no_grad():
+        want = pruner.refiner.score_normalized(
+            xs.float(), match_scores=torch.from_numpy(scores).float()[None]
+        )
+    assert np.array_equal(both, (pruner.refiner.probabilities(want) > 0.5)[0].numpy())
+    assert pruner(rec).shape == (120,)  # descriptor matches: ratio and mutual
+
+
+def test_init_from_maps_the_side_channels_by_name(tmp_path):
+    from lmc_kornia.training.module import LMCLightningModule
+    from lmc_kornia.training.warm_start import init_from
+
+    torch.manual_seed(0)
+    src = LMCRefiner(side_info=["ratio", "mutual"], **SMALL).eval()
+    with torch.no_grad():  # side columns that matter: a copy by position would mix them up
+        src.net.geom_embed.weight[:, 6:] = torch.randn_like(src.net.geom_embed.weight[:, 6:])
+    path = src.save_pretrained(tmp_path / "src.pt")
+    module = LMCLightningModule(model={**SMALL, "side_info": ["ratio", "mutual", "match_scores"]}, lmf=None)
+    init_from(module, str(path))
+    net = module.net.eval()
+    xs, _ = coherent_motion(120, 0.5, 4)
+    given = {"ratio": torch.rand(1, 120), "mutual": (torch.rand(1, 120) > 0.5).float()}
+    with torch.no_grad():
+        a = src.net(xs, side=side_tensor(src.net.conf["side_info"], given, xs))
+        b = net(xs, side=side_tensor(net.conf["side_info"], given, xs))
+    assert torch.allclose(a, b, atol=1e-5)  # the source on its own inputs
+    w = net.geom_embed.weight.detach()
+    assert float(w[:, [8, 11]].abs().sum()) == 0  # match_scores and its flag start at zero
+
+
+def test_validation_takes_several_caches_each_read_as_alone(tmp_path):
+    from lmc_kornia.data import PreparedDataModule
+    from lmc_kornia.data.pipeline.mix import InlierMix
+    from lmc_kornia.data.pipeline.prepared import PreparedPairs
+    from tests.helpers import tiny_cache
+
+    a, b = tiny_cache(tmp_path / "a.h5", "pairs", 3), tiny_cache(tmp_path / "b.h5", "pairs", 2)
+    dm = PreparedDataModule(train=str(a), val=[str(a), str(b)], mix={}, num_workers=0)
+    val = dm.dataset("val")
+    assert len(val) == 5 and len(dm.dataset("test")) == 5
+    alone = PreparedPairs(b, mix=InlierMix(), mix_seed=0)[1]  # the regimes of a cache validated alone
+    assert val[4]["regime"] == alone["regime"] and np.array_equal(val[4]["pixels"], alone["pixels"])

@@ -31,6 +31,7 @@ WEIGHT_EXPERIMENTS = {
     "pose_sift_v2",
     "pose_v3",
     "pose_v3_fast",
+    "pose_v3_lg",
 }
 
 
@@ -63,7 +64,14 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
     if experiment in WEIGHT_EXPERIMENTS:
         cache = tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
         data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
-        if experiment not in ("pose_sift_v1", "pose_v2", "pose_sift_v2", "pose_v3", "pose_v3_fast"):
+        if experiment not in (
+            "pose_sift_v1",
+            "pose_v2",
+            "pose_sift_v2",
+            "pose_v3",
+            "pose_v3_fast",
+            "pose_v3_lg",
+        ):
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES
     else:

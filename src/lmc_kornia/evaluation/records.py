@@ -34,6 +34,7 @@ _ITEM_KEYS = (
     "image_feats",
     "geom_feats",
     "ratio",
+    "match_scores",
     "image0",
     "image1",
 )

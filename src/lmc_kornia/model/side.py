@@ -40,22 +40,41 @@ def accepted_sets(side_info: Sequence[str]) -> list[tuple[str, ...]]:
 
 
 def side_tensor(
-    side_info: Sequence[str], inputs: Mapping[str, Tensor | None], like: Tensor, mask: Tensor | None = None
+    side_info: Sequence[str],
+    inputs: Mapping[str, Tensor | None],
+    like: Tensor,
+    mask: Tensor | None = None,
+    rows: Mapping[str, Tensor] | None = None,
 ) -> Tensor | None:
     """The network's side input :math:`(B, N, 2S)`, ``S = len(side_info)``, from per-match tensors.
 
     Args:
         side_info: the weight's channels; inputs: ``ratio``, ``mutual``, ``match_scores`` :math:`(B, N)`.
         like: the correspondences :math:`(B, N, 4)`; mask: :math:`(B, N)` real rows.
+        rows: per channel, :math:`(B,)` bools: the pairs that carry it (a training batch mixing
+            descriptor matches and a learned matcher's; default: every pair of a given tensor).
 
     Returns None for a coordinates-only weight, else the ``S`` values then the ``S`` present flags.
     Raises ValueError naming missing channels, a wrong shape or values outside [0, 1].
     """
     if not side_info:
         return None
-    given = {k for k in side_info if inputs.get(k) is not None}
+    b, n = like.shape[:2]
+    carried = {}
+    for name in side_info:
+        r = (rows or {}).get(name)
+        if inputs.get(name) is None:
+            carried[name] = torch.zeros(b, dtype=torch.bool)
+        else:
+            carried[name] = torch.ones(b, dtype=torch.bool) if r is None else r.detach().bool().cpu()
     sets = accepted_sets(side_info)
-    if not any(given == set(s) for s in sets):
+    if rows:  # the channel sets of the batch's pairs
+        patterns = {frozenset(c for c in side_info if bool(carried[c][i])) for i in range(b)}
+    else:
+        patterns = {frozenset(c for c in side_info if inputs.get(c) is not None)}
+    for given in patterns:
+        if any(given == set(s) for s in sets):
+            continue
         wants = " or ".join(
             f"{' and '.join(s)} ({kind})"
             for kind, s in zip(SOURCES, (tuple(c for c in ch if c in side_info) for ch in SOURCES.values()))
@@ -70,12 +89,12 @@ def side_tensor(
             + (f"; missing: {'; '.join(_HOW[c] for c in missing)}" if missing else "")
             + (f"; not given together with the others: {extra}" if extra and not missing else "")
         )
-    b, n = like.shape[:2]
     m = torch.ones(b, n, dtype=torch.bool, device=like.device) if mask is None else mask
     cols, flags = [], []
     for name in side_info:
+        real = m & carried[name].to(like.device)[:, None]
+        flags.append(real.to(like.dtype))
         v = inputs.get(name)
-        flags.append(like.new_full((b, n), float(v is not None)) * m)
         if v is None:
             cols.append(like.new_zeros(b, n))
             continue
@@ -84,11 +103,34 @@ def side_tensor(
             raise ValueError(f"{name} must have shape (B, N) = {(b, n)}, got {shape}")
         v = v.to(device=like.device, dtype=like.dtype)
         if CHECKS:
-            real = v[m]
-            if not bool(torch.isfinite(real).all()) or bool((real < 0).any()) or bool((real > 1).any()):
+            vals = v[real]
+            if not bool(torch.isfinite(vals).all()) or bool((vals < 0).any()) or bool((vals > 1).any()):
                 raise ValueError(f"{name} must hold values in [0, 1] on real rows (no NaN/Inf)")
-        cols.append(torch.where(m, v, torch.zeros_like(v)))
+        cols.append(torch.where(real, v, torch.zeros_like(v)))
     return torch.stack(cols + flags, -1)
+
+
+def prefer_learned(side_info: Sequence[str], rows: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Which pairs feed which channels, a learned matcher's scores first: a pair that carries
+    ``match_scores`` (LightGlue's matches, whose descriptors give ``ratio`` and ``mutual`` too)
+    feeds a weight that reads ``match_scores`` those alone, as it was trained.
+
+    ``rows``: channel → :math:`(B,)` bools (the pairs that carry it); returns the pairs that feed it.
+    """
+    out = {k: v.bool() for k, v in rows.items()}
+    learned = out.get("match_scores")
+    if learned is not None and "match_scores" in side_info:
+        for k in SOURCES["descriptor matching"]:
+            if k in out:
+                out[k] = out[k] & ~learned
+    return out
+
+
+def batch_side(side_info: Sequence[str], batch: Mapping[str, Tensor]) -> Tensor | None:
+    """:func:`side_tensor` of a padded training batch (``pad_collate``: ``<channel>_given`` (B,)
+    says which pairs carry a channel), each pair feeding the channels of :func:`prefer_learned`."""
+    rows = {k: batch[f"{k}_given"] for k in SIDE_CHANNELS if f"{k}_given" in batch}
+    return side_tensor(side_info, batch, batch["xs"], batch["mask"], prefer_learned(side_info, rows))
 
 
 #: the pre-filters of :func:`prefilter_mask`; ``"auto"``: ``"mutual"`` for weights reading ``mutual``

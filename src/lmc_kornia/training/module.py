@@ -21,7 +21,7 @@ from torch import Tensor
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
-from lmc_kornia.model.side import inlier_probabilities, side_tensor
+from lmc_kornia.model.side import batch_side, inlier_probabilities
 from lmc_kornia.training.losses import balanced_bce, distillation_loss, geometric_loss
 from lmc_kornia.twoview.epipolar import pose_from_weights
 from lmc_kornia.twoview.metrics import PairF1, PoseAUC
@@ -136,7 +136,7 @@ class LMCLightningModule(L.LightningModule):
                 eigvals=batch.get("eigvals") if same_eig else None,
                 eigvecs=batch.get("eigvecs") if same_eig else None,
                 mask=batch["mask"],
-                side=side_tensor(teacher.conf["side_info"], batch, batch["xs"], batch["mask"]),
+                side=batch_side(teacher.conf["side_info"], batch),
             )
 
     @property
@@ -151,7 +151,7 @@ class LMCLightningModule(L.LightningModule):
             eigvals=batch.get("eigvals"),
             eigvecs=batch.get("eigvecs"),
             mask=batch["mask"],
-            side=side_tensor(self.net.conf["side_info"], batch, batch["xs"], batch["mask"]),
+            side=batch_side(self.net.conf["side_info"], batch),
         )
 
     def model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:

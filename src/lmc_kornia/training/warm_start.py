@@ -18,9 +18,19 @@ def init_from(module: LMCLightningModule, source: str) -> int:
     E.g. LMCNet-F from the coordinates-only model: everything but the feature embedding is
     copied. Returns the number of tensors copied (logged, and recorded in the meta).
     """
-    theirs = LMCRefiner.from_pretrained(source).net.state_dict()
-    mine = module.net.state_dict()
+    net = LMCRefiner.from_pretrained(source).net
+    theirs, mine = net.state_dict(), module.net.state_dict()
     same = {k: v for k, v in theirs.items() if k in mine and mine[k].shape == v.shape}
+    embeds = [d.get("geom_embed.weight") for d in (theirs, mine)]
+    if (
+        embeds[0] is not None
+        and embeds[1] is not None
+        and embeds[0].shape[0] == embeds[1].shape[0]
+        and _embed_inputs(net.conf) != _embed_inputs(module.net.conf)
+    ):
+        same["geom_embed.weight"] = _embed_by_name(
+            theirs["geom_embed.weight"], net.conf, mine["geom_embed.weight"], module.net.conf
+        )
     for k, v in theirs.items():  # a layer with more input channels here (e.g. + geom_feats):
         w = mine.get(k)  # its first channels from the weight, the new ones start at zero
         widen = w is not None and k not in same and w.dim() == v.dim() >= 2 and w.shape[0] == v.shape[0]
@@ -38,3 +48,23 @@ def init_from(module: LMCLightningModule, source: str) -> int:
             len(mine),
         )
     return len(same)
+
+
+def _embed_inputs(conf: dict) -> list[str]:
+    """Names of the geometry embedding's input channels: 6 of the correspondence, the
+    ``geom_feats``, then each side channel's value and its "present" flag (model/side.py)."""
+    side = list(conf.get("side_info") or [])
+    geom = [f"geom_feats{i}" for i in range(int(conf.get("geom_feats_dim") or 0))]
+    return [f"xs{i}" for i in range(6)] + geom + side + [f"{n} present" for n in side]
+
+
+def _embed_by_name(theirs: torch.Tensor, their_conf: dict, mine: torch.Tensor, my_conf: dict) -> torch.Tensor:
+    """The embedding's weight with each input channel copied from the source's channel of the
+    same name; a channel the source lacks starts at zero (so the model is the source on inputs
+    without it), e.g. ``match_scores`` added to a weight that reads ``ratio`` and ``mutual``."""
+    src = {n: j for j, n in enumerate(_embed_inputs(their_conf))}
+    out = mine.new_zeros(mine.shape)
+    for j, name in enumerate(_embed_inputs(my_conf)):
+        if name in src:
+            out[:, j] = theirs[:, src[name]]
+    return out

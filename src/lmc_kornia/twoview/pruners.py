@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.lmf import laplacian_motion_fitting
-from lmc_kornia.model.side import SIDE_CHANNELS
+from lmc_kornia.model.side import SIDE_CHANNELS, prefer_learned
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import resolve_device
 from lmc_kornia.twoview.estimators import PairPose
@@ -327,10 +327,13 @@ class LMCNetPruner(Pruner):
         feats: dict[str, torch.Tensor] = {}
         if self.refiner.net.conf.get("image_feats_dim"):
             feats = {k: torch.from_numpy(rec[k]).float()[None].to(dev) for k in ("image_feats", "geom_feats")}
+        side = self.refiner.net.conf.get("side_info") or []
+        present = dict.fromkeys((k for k in SIDE_CHANNELS if k in rec), torch.ones(1, dtype=torch.bool))
+        carried = prefer_learned(side, present)
         given = {
             k: torch.from_numpy(np.asarray(rec[k], dtype=np.float32))[None].to(dev)
-            for k in SIDE_CHANNELS
-            if k in rec
+            for k, c in carried.items()
+            if bool(c[0])
         }
         # the refiner's own path after normalisation: side information, the pre-filter, the backend
         with torch.no_grad():

@@ -25,7 +25,8 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
         items: dicts with ``xs`` :math:`(N_i, 4)`, ``labels`` :math:`(N_i,)` in {+1, −1, 0}
             and optionally ``virtual`` :math:`(V, 4)`, ``R`` (3, 3), ``t`` (3,), ``K0``, ``K1``,
             ``hw`` (2,), ``image_feats`` :math:`(N_i, C)`, ``geom_feats`` :math:`(N_i, C)`,
-            side information ``ratio``, ``mutual``, ``match_scores`` :math:`(N_i,)`.
+            side information ``ratio``, ``mutual``, ``match_scores`` :math:`(N_i,)` (a key some
+            items lack is stacked with zeros there and ``<key>_given`` :math:`(B,)` says which have it).
         eig: if given, ``{"k_e", "knn", "sigma", "min_weight", "laplacian"}``: eigenpairs are
             computed here (in the data workers) and added as ``eigvals``/``eigvecs``.
 
@@ -53,12 +54,15 @@ def pad_collate(items: Sequence[dict[str, Any]], eig: dict[str, Any] | None = No
             for i, it in enumerate(items):
                 f[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it[key]), dtype=torch.float32)
             out[key] = f
-    for key in SIDE_CHANNELS:  # per-match side information (B, N), 0 on padding
-        if all(it.get(key) is not None for it in items):
+    for key in SIDE_CHANNELS:  # per-match side information (B, N), 0 on padding and where absent
+        given = [it.get(key) is not None for it in items]
+        if any(given):
             v = torch.zeros(b, n, dtype=torch.float32)
             for i, it in enumerate(items):
-                v[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it[key], dtype=np.float32))
+                if given[i]:
+                    v[i, : len(it["xs"])] = torch.as_tensor(np.asarray(it[key], dtype=np.float32))
             out[key] = v
+            out[f"{key}_given"] = torch.tensor(given)
     has_pose = torch.tensor([("R" in it and it["R"] is not None) for it in items])
     if bool(has_pose.any()):
         eye = np.eye(3)

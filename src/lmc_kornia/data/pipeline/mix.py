@@ -4,6 +4,9 @@ A model trained on raw putatives drops good matches from clean inputs and the ot
 :class:`InlierMix` draws one regime per sample from the cache's cues and labels: ``raw``,
 ``ratio`` (a threshold in ``ratio_range``), ``mutual``, ``mutual_ratio`` and ``clean`` (a learned
 matcher's output, simulated: inliers and the best-ratio outliers, an inlier share in ``clean_range``).
+A learned matcher's pair (LightGlue's matches with their ``match_scores``, prepared at a low filter
+threshold) always takes the regime ``lightglue``: the matches LightGlue keeps at a filter threshold
+drawn in ``lightglue_range`` (its default 0.1 for validation: ``lightglue_range=[0.1, 0.1]``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ class InlierMix:
     clean: float = 0.2
     ratio_range: tuple[float, float] = (0.6, 0.95)
     clean_range: tuple[float, float] = (0.5, 0.98)
+    lightglue_range: tuple[float, float] = (0.01, 0.5)
     min_matches: int = 16
 
     def __post_init__(self) -> None:
@@ -34,9 +38,9 @@ class InlierMix:
             raise ValueError(
                 f"inlier mix weights must be >= 0 and not all 0, got {dict(zip(MODES, weights))}"
             )
-        for name in ("ratio_range", "clean_range"):
+        for name in ("ratio_range", "clean_range", "lightglue_range"):
             lo, hi = getattr(self, name)
-            if not 0 < lo <= hi <= 1:
+            if not 0 < lo <= hi <= 1 and not (name == "lightglue_range" and 0 <= lo <= hi < 1):
                 raise ValueError(f"inlier mix {name} must be [lo, hi] with 0 < lo <= hi <= 1, got {[lo, hi]}")
         if self.min_matches < 1:
             raise ValueError(f"inlier mix min_matches must be >= 1, got {self.min_matches}")
@@ -61,14 +65,21 @@ class InlierMix:
         labels: np.ndarray,
         ratio: np.ndarray | None,
         mutual: np.ndarray | None,
+        match_scores: np.ndarray | None = None,
     ) -> tuple[np.ndarray, str]:
         """Indices of the kept putatives (sorted) and the regime drawn.
 
         Args:
             labels: (n,) in {+1, −1, 0}; ratio: (n,) Lowe ratios; mutual: (n,) mutual flags
-                (regimes needing a missing cue are not drawn).
+                (regimes needing a missing cue are not drawn); match_scores: (n,) a learned
+                matcher's confidences (the pair then takes the regime ``lightglue``).
         """
         n = len(labels)
+        if match_scores is not None:
+            keep = np.asarray(match_scores) > rng.uniform(*self.lightglue_range)
+            if keep.sum() < min(self.min_matches, n):
+                return np.arange(n), "lightglue"
+            return np.flatnonzero(keep), "lightglue"
         w = self.weights()
         if ratio is None:
             w[[1, 3, 4]] = 0.0

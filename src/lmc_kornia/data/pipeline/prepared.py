@@ -22,7 +22,7 @@ from lmc_kornia.data.pipeline.stream import ConcatPairs, Draw, item_index
 from lmc_kornia.twoview.geometry import essential_from_pose, normalize_matches, normalized_virtual_grid
 
 #: per-match arrays, cut together when a sample keeps a subset of the matches
-ROW_KEYS = ("labels", "pixels", "xs", "image_feats", "geom_feats", "ratio", "mutual")
+ROW_KEYS = ("labels", "pixels", "xs", "image_feats", "geom_feats", "ratio", "mutual", "match_scores")
 REQUIRED = {"pixels": 2, "labels": 1, "image_feats": 2, "geom_feats": 2, "hw0": 1, "hw1": 1}
 
 
@@ -105,7 +105,7 @@ class PreparedPairs(LazyFile, Dataset):
         if self.features:
             item["image_feats"] = np.asarray(g["image_feats"], dtype=np.float32)
             item["geom_feats"] = np.asarray(g["geom_feats"], dtype=np.float32)
-        for key in ("ratio", "mutual"):  # per-match descriptor cues, when the cache has them
+        for key in ("ratio", "mutual", "match_scores"):  # per-match side information, when cached
             if key in g:
                 item[key] = np.asarray(g[key], dtype=np.float32)
         for key in ("image0", "image1", "scene"):
@@ -127,7 +127,9 @@ class PreparedPairs(LazyFile, Dataset):
         keep = None
         if self.mix is not None:
             rng = i.rng() if isinstance(i, Draw) else np.random.default_rng([self.mix_seed, i])
-            keep, item["regime"] = self.mix.select(rng, item["labels"], item.get("ratio"), item.get("mutual"))
+            keep, item["regime"] = self.mix.select(
+                rng, item["labels"], item.get("ratio"), item.get("mutual"), item.get("match_scores")
+            )
         if not isinstance(i, Draw) or self.max_rows is None:
             return keep
         lo, hi = self.max_rows
@@ -158,8 +160,8 @@ class PreparedDataModule(SplitDataModule):
     """Train/val/test loaders over caches written by ``python -m lmc_kornia.prepare``.
 
     Args:
-        train: a cache path or a list of them (concatenated); val, test: cache paths (``val``
-            defaults to ``test``; None entries are skipped).
+        train: a cache path or a list of them (concatenated); val, test: a cache path or a list
+            (``val`` defaults to ``test``; None entries are skipped).
         features: feed LMCNet-F features; batch_size, num_workers: DataLoader settings.
         max_rows: cut training pairs to random subsets of at most this many rows (an int, or a
             ``[lo, hi]`` range drawn per batch).
@@ -181,8 +183,8 @@ class PreparedDataModule(SplitDataModule):
     def __init__(
         self,
         train: str | list[str] | None = None,
-        val: str | None = None,
-        test: str | None = None,
+        val: str | list[str] | None = None,
+        test: str | list[str] | None = None,
         features: bool = False,
         batch_size: int = 16,
         num_workers: int = 2,
@@ -222,7 +224,10 @@ class PreparedDataModule(SplitDataModule):
         if path is None:
             raise ValueError(f"no {split} cache given (data.{split}=...)")
         if split != "train":
-            return PreparedPairs(path, self.features, mix=self.mix, mix_seed=self.val_seed)
+            evals = [
+                PreparedPairs(p, self.features, mix=self.mix, mix_seed=self.val_seed) for p in _as_list(path)
+            ]
+            return evals[0] if len(evals) == 1 else ConcatPairs(evals)
         parts: list[Dataset] = [PreparedPairs(p, self.features, self.max_rows, mix=self.mix) for p in path]
         if self.synthetic:
             from lmc_kornia.data.datasets.synthetic import SyntheticConfig
