@@ -299,8 +299,10 @@ def test_the_lightglue_regime_keeps_what_lightglue_keeps_at_a_drawn_filter_thres
         len(InlierMix().select(np.random.default_rng(s), labels, None, None, scores)[0]) for s in range(20)
     }
     assert len(drawn) > 5 and max(drawn) <= 99 and min(drawn) >= 49  # thresholds in [0.01, 0.5]
-    with pytest.raises(ValueError, match="lightglue_range"):
+    with pytest.raises(ValueError, match=r"lightglue_range must be \[lo, hi\] with 0 <= lo <= hi < 1"):
         InlierMix(lightglue_range=(0.5, 0.2))
+    with pytest.raises(ValueError, match="ratio_range must be .* 0 < lo"):
+        InlierMix(ratio_range=(0.0, 0.5))
 
 
 def test_the_evaluation_pruner_gives_a_learned_matcher_weight_the_scores_alone(tmp_path):

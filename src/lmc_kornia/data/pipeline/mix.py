@@ -40,8 +40,10 @@ class InlierMix:
             )
         for name in ("ratio_range", "clean_range", "lightglue_range"):
             lo, hi = getattr(self, name)
-            if not 0 < lo <= hi <= 1 and not (name == "lightglue_range" and 0 <= lo <= hi < 1):
-                raise ValueError(f"inlier mix {name} must be [lo, hi] with 0 < lo <= hi <= 1, got {[lo, hi]}")
+            threshold = name == "lightglue_range"  # a filter threshold: 0 keeps every match, 1 none
+            if not ((0 <= lo <= hi < 1) if threshold else (0 < lo <= hi <= 1)):
+                rule = "0 <= lo <= hi < 1" if threshold else "0 < lo <= hi <= 1"
+                raise ValueError(f"inlier mix {name} must be [lo, hi] with {rule}, got {[lo, hi]}")
         if self.min_matches < 1:
             raise ValueError(f"inlier mix min_matches must be >= 1, got {self.min_matches}")
 
