@@ -29,7 +29,7 @@ import torch
 from lmc_kornia.data.pipeline.cache import drop_partial, is_lock_error, write_group
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.io import read_gray
-from lmc_kornia.twoview.matching import lightglue_matches, match_attributes
+from lmc_kornia.twoview.matching import match_features
 
 #: matching settings only LightGlue reads (left out of the other matchers' cache hashes)
 _LIGHTGLUE_KEYS = ("filter_threshold", "lightglue_weights")
@@ -148,18 +148,10 @@ class StageCache:
     ) -> dict[str, np.ndarray]:
         """The putative matches of the images with feature keys ``key0``, ``key1`` (cached);
         LightGlue also needs the image sizes ``(H, W)``."""
-        m = self.matching
-        if m["matcher"] == "lightglue":
-            if hw0 is None or hw1 is None:
-                raise ValueError("matcher 'lightglue' needs the image sizes hw0, hw1")
+        if self.matching["matcher"] == "lightglue" and (hw0 is None or hw1 is None):
+            raise ValueError("matcher 'lightglue' needs the image sizes hw0, hw1")  # before the cache
 
-            def compute() -> dict[str, np.ndarray]:
-                return lightglue_matches(
-                    a0, a1, hw0, hw1, m.get("filter_threshold", 0.1), m.get("lightglue_weights")
-                )
-        else:
-
-            def compute() -> dict[str, np.ndarray]:
-                return match_attributes(a0, a1, m["matcher"], m["ratio"])
+        def compute() -> dict[str, np.ndarray]:
+            return match_features(a0, a1, hw0, hw1, self.matching)
 
         return self._cached(self.match_path, f"{key0}_{key1}", "matches", compute)

@@ -163,10 +163,26 @@ def putatives(
     return out
 
 
+def match_features(
+    attr0: dict[str, Tensor], attr1: dict[str, Tensor], hw0: Any, hw1: Any, conf: dict[str, Any]
+) -> dict[str, np.ndarray]:
+    """The putatives ``conf`` asks for (``matcher``, default ``nn``; ``ratio``; for LightGlue
+    ``filter_threshold``, ``lightglue_weights``): :func:`match_attributes` or, for
+    ``"lightglue"``, :func:`lightglue_matches` (which needs the image sizes ``hw0``, ``hw1``)."""
+    matcher = conf.get("matcher", "nn")
+    if matcher != "lightglue":
+        return match_attributes(attr0, attr1, matcher, conf.get("ratio", 0.8))
+    if hw0 is None or hw1 is None:
+        raise ValueError("matcher 'lightglue' needs the image sizes hw0, hw1")
+    return lightglue_matches(
+        attr0, attr1, hw0, hw1, conf.get("filter_threshold", 0.1), conf.get("lightglue_weights")
+    )
+
+
 def detect_and_match(img0: np.ndarray, img1: np.ndarray, conf: dict[str, Any]) -> dict[str, np.ndarray]:
-    """:func:`detect` both images, :func:`match_attributes` (or :func:`lightglue_matches`),
-    :func:`putatives` (``conf`` holds ``detector``, ``num_features``, ``contrast_threshold``,
-    ``weights``, ``matcher``, ``ratio``, and for LightGlue ``filter_threshold``, ``lightglue_weights``)."""
+    """:func:`detect` both images, :func:`match_features`, :func:`putatives` (``conf`` holds
+    ``detector``, ``num_features``, ``contrast_threshold``, ``weights``, ``matcher``, ``ratio``,
+    and for LightGlue ``filter_threshold``, ``lightglue_weights``)."""
     kw = {
         "detector": conf.get("detector", "opencv_sift"),
         "num_features": conf.get("num_features", 2000),
@@ -174,16 +190,4 @@ def detect_and_match(img0: np.ndarray, img1: np.ndarray, conf: dict[str, Any]) -
         "weights": conf.get("weights"),
     }
     a0, a1 = detect(img0, **kw), detect(img1, **kw)
-    matcher = conf.get("matcher", "nn")
-    if matcher == "lightglue":
-        m = lightglue_matches(
-            a0,
-            a1,
-            img0.shape[:2],
-            img1.shape[:2],
-            conf.get("filter_threshold", 0.1),
-            conf.get("lightglue_weights"),
-        )
-    else:
-        m = match_attributes(a0, a1, matcher, conf.get("ratio", 0.8))
-    return putatives(a0, a1, m)
+    return putatives(a0, a1, match_features(a0, a1, img0.shape[:2], img1.shape[:2], conf))

@@ -22,7 +22,7 @@ import torch
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.geometry import epipolar_labels, pixels_to_camera
 from lmc_kornia.twoview.io import read_gray
-from lmc_kornia.twoview.matching import lightglue_matches, match_attributes, putatives
+from lmc_kornia.twoview.matching import match_features, putatives
 
 
 @dataclass
@@ -237,12 +237,7 @@ def match_pair(
     """The cache record of one candidate pair, or None and why it is not kept."""
     f0, hw0 = _features(scene.image_dir / a, scene.dist.get(a), scene.K[a], conf)
     f1, hw1 = _features(scene.image_dir / b, scene.dist.get(b), scene.K[b], conf)
-    if conf.get("matcher", "nn") == "lightglue":
-        threshold = conf.get("filter_threshold", 0.1)
-        m = lightglue_matches(f0, f1, hw0, hw1, threshold, conf.get("lightglue_weights"))
-    else:
-        m = match_attributes(f0, f1, conf.get("matcher", "nn"), conf.get("ratio", 0.8))
-    put = putatives(f0, f1, m)
+    put = putatives(f0, f1, match_features(f0, f1, hw0, hw1, conf))
     R, t = relative_pose(scene.T_cw[a], scene.T_cw[b])
     K0, K1 = scene.K[a], scene.K[b]
     px = put["pixels"].astype(np.float64)
