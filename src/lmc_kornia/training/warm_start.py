@@ -10,28 +10,27 @@ from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.training.module import LMCLightningModule
 
 log = logging.getLogger(__name__)
+#: the geometry embedding, the one layer whose inputs depend on the model's options
+EMBED = "geom_embed.weight"
 
 
 def init_from(module: LMCLightningModule, source: str) -> int:
     """Warm start: copy every tensor of a weight (name or path) whose name and shape match.
 
     E.g. LMCNet-F from the coordinates-only model: everything but the feature embedding is
-    copied. Returns the number of tensors copied (logged, and recorded in the meta).
+    copied (the geometry embedding by input channel name, :func:`_embed_by_name`). Returns the
+    number of tensors copied (logged, and recorded in the meta).
     """
     net = LMCRefiner.from_pretrained(source).net
     theirs, mine = net.state_dict(), module.net.state_dict()
     same = {k: v for k, v in theirs.items() if k in mine and mine[k].shape == v.shape}
-    embeds = [d.get("geom_embed.weight") for d in (theirs, mine)]
-    if (
-        embeds[0] is not None
-        and embeds[1] is not None
-        and embeds[0].shape[0] == embeds[1].shape[0]
-        and _embed_inputs(net.conf) != _embed_inputs(module.net.conf)
-    ):
-        same["geom_embed.weight"] = _embed_by_name(
-            theirs["geom_embed.weight"], net.conf, mine["geom_embed.weight"], module.net.conf
-        )
-    for k, v in theirs.items():  # a layer with more input channels here (e.g. + geom_feats):
+    src, dst = theirs.get(EMBED), mine.get(EMBED)
+    # other geometry inputs (geom_feats, side channels): each input channel from the source's channel
+    # of the same name, so a weight that reads more starts as the source on the source's inputs
+    other_inputs = _embed_inputs(net.conf) != _embed_inputs(module.net.conf)
+    if src is not None and dst is not None and src.shape[0] == dst.shape[0] and other_inputs:
+        same[EMBED] = _embed_by_name(src, net.conf, dst, module.net.conf)
+    for k, v in theirs.items():  # any other layer with more input channels here:
         w = mine.get(k)  # its first channels from the weight, the new ones start at zero
         widen = w is not None and k not in same and w.dim() == v.dim() >= 2 and w.shape[0] == v.shape[0]
         if widen and w is not None and w.shape[2:] == v.shape[2:] and w.shape[1] > v.shape[1]:
