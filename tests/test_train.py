@@ -32,6 +32,7 @@ WEIGHT_EXPERIMENTS = {
     "pose_v3",
     "pose_v3_fast",
     "pose_v3_lg",
+    "pose_v3_prune",
 }
 
 
@@ -71,9 +72,12 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
             "pose_v3",
             "pose_v3_fast",
             "pose_v3_lg",
+            "pose_v3_prune",
         ):
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES
+        if experiment == "pose_v3_prune":  # heads after blocks 1-3 need four blocks
+            tiny = [*TINY_FILES, "model.num_blocks=4"]
     else:
         data, tiny = ["data=synthetic"], TINY
     cfg = train_cfg([f"+experiment={experiment}", *data, "+trainer.fast_dev_run=true", *tiny], tmp_path)

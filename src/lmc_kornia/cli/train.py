@@ -208,6 +208,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         decay_every=cfg.optim.decay_every,
         decay_factor=cfg.optim.decay_factor,
         min_lr=cfg.optim.min_lr,
+        trainable=OmegaConf.to_container(cfg.optim.trainable) if cfg.optim.get("trainable") else None,  # type: ignore[arg-type]
         **cfg.loss,
     )
     if cfg.get("ckpt_path"):

@@ -268,3 +268,19 @@ class LMCBlock(nn.Module):
         f = _add_residual(self._lc(self.lc1, f, knn, mask), f)
         f = self.cn1(f, mask)
         return _add_residual(self._cr(self.cr1, f, smoother, mask), f)
+
+
+class PruneHead(nn.Module):
+    """A cheap inlier logit after an early LMCBlock: ``BN → ReLU → Conv1x1``, the predictor's form,
+    :math:`(B, d, N) → (B, N)`. LightGlue's per-layer confidence in spirit: the network drops the
+    matches it calls confident outliers there and runs its later blocks on the rest
+    (:attr:`LMCNet.default_conf` ``prune_*``)."""
+
+    def __init__(self, channels: int = 128) -> None:
+        super().__init__()
+        self.bn = MaskedBatchNorm(channels)
+        self.conv = Conv1x1(channels, 1)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        # float32 logits also under autocast, as the predictor's
+        return widen(self.conv(F.relu(self.bn(x, mask))).squeeze(1))

@@ -21,10 +21,12 @@ from lmc_kornia.checks import (
     check_points,
     masked_fill_rows,
 )
+from lmc_kornia.flat import scatter_rows
 from lmc_kornia.graph import GraphLaplacian, graph_laplacian, knn_graph, laplacian_eigenpairs, solver_dtype
-from lmc_kornia.model.layers import ContextNorm, LMCBlock, Smoother
+from lmc_kornia.model.layers import ContextNorm, LMCBlock, PruneHead, Smoother
 from lmc_kornia.model.norms import MaskedBatchNorm
 from lmc_kornia.model.ops import Conv1x1, full_precision, widen
+from lmc_kornia.model.pruning import check_prune_conf, check_pruning, pruned_inputs
 from lmc_kornia.model.side import check_side_info
 
 
@@ -58,6 +60,7 @@ def _check_conf(c: dict[str, Any]) -> None:
         raise ValueError(f"LMCNet option min_weight must be in [0, 1], got {c['min_weight']!r}")
     if not (c["eta0"] >= 0 and c["eta_init"] >= 0):
         raise ValueError(f"LMCNet options eta0, eta_init must be >= 0, got {c['eta0']!r}, {c['eta_init']!r}")
+    check_prune_conf(c["prune_heads"], c["prune_after"], c["prune_threshold"], c["num_blocks"])
     choices = {
         "spectral": ("eig", "solve"),
         "laplacian": ("reference", "normalized"),
@@ -76,8 +79,12 @@ class LMCNet(nn.Module):
             ``num_blocks``), the graph (``knn``, ``sigma``, ``min_weight``, ``laplacian``),
             smoothing (``spectral`` ``"eig"`` with ``k_e`` eigenpairs or ``"solve"`` by CG,
             ``eta0`` of the LMF residual, ``eta_init`` of the CR-Layers, ``eig_method``), inputs
-            (``image_feats_dim`` 134 for LMCNet-F, ``geom_feats_dim``, ``side_info``) and the
-            Table 5 ablations ``use_lc``, ``use_cr``.
+            (``image_feats_dim`` 134 for LMCNet-F, ``geom_feats_dim``, ``side_info``), the
+            Table 5 ablations ``use_lc``, ``use_cr``, and adaptive width (LightGlue's point
+            pruning): ``prune_heads`` lists the blocks after which a :class:`PruneHead` sits;
+            in eval mode, ``prune_after`` (0: off) names the head whose matches below
+            probability ``prune_threshold`` are dropped before the later blocks, which run on
+            the rest with their own graph and eigenpairs (:meth:`set_pruning`).
 
     Example:
         >>> net = LMCNet().eval()
@@ -104,6 +111,9 @@ class LMCNet(nn.Module):
         "side_info": [],
         "use_lc": True,
         "use_cr": True,
+        "prune_heads": [],
+        "prune_after": 0,
+        "prune_threshold": 0.05,
     }
 
     def __init__(self, **conf: Any) -> None:
@@ -127,6 +137,19 @@ class LMCNet(nn.Module):
         )
         self.predictor_bn = MaskedBatchNorm(d)
         self.predictor = Conv1x1(d, 1)
+        c["prune_heads"] = sorted(c["prune_heads"])
+        if c["prune_heads"]:
+            self.prune_heads = nn.ModuleDict({str(k): PruneHead(d) for k in c["prune_heads"]})
+
+    def set_pruning(self, after: int | None = None, threshold: float | None = None) -> LMCNet:
+        """Change the inference pruning (``prune_after``: 0 off, or a block of ``prune_heads``;
+        ``prune_threshold``); None keeps a setting. Returns ``self``."""
+        c = self.conf
+        after = c["prune_after"] if after is None else after
+        threshold = c["prune_threshold"] if threshold is None else threshold
+        check_pruning(after, threshold, c["prune_heads"])
+        c["prune_after"], c["prune_threshold"] = after, float(threshold)
+        return self
 
     @property
     def etas(self) -> dict[str, float]:
@@ -157,7 +180,8 @@ class LMCNet(nn.Module):
         eigvecs: Tensor | None = None,
         mask: Tensor | None = None,
         side: Tensor | None = None,
-    ) -> Tensor:
+        return_heads: bool = False,
+    ) -> Tensor | tuple[Tensor, dict[int, Tensor]]:
         """Inlier logits of a batch of correspondences.
 
         Args:
@@ -166,9 +190,12 @@ class LMCNet(nn.Module):
             eigvals, eigvecs: precomputed :math:`(B, k_e)`, :math:`(B, N, k_e)`; None: computed.
             mask: :math:`(B, N)` bool real rows.
             side: :math:`(B, N, 2S)` (:func:`~lmc_kornia.model.side.side_tensor`).
+            return_heads: also return each pruning head's logits :math:`(B, N)` by block (training).
 
         Returns:
-            :math:`(B, N)` logits in the parameters' dtype (inputs are cast to it); padding 0.
+            :math:`(B, N)` logits in the parameters' dtype (inputs are cast to it); padding 0. In
+            eval mode with ``prune_after`` set, a pruned row's logit is its head's (below
+            ``logit(prune_threshold)``).
         """
         c = self.conf
         check_points(xs)
@@ -179,7 +206,8 @@ class LMCNet(nn.Module):
         image_feats, geom_feats = _cast(image_feats, dtype), _cast(geom_feats, dtype)
         b, n, _ = xs.shape
         if n == 0 or b == 0:
-            return xs.new_zeros(b, n)
+            empty = xs.new_zeros(b, n)
+            return (empty, {k: empty.clone() for k in c["prune_heads"]}) if return_heads else empty
         if bool(c["image_feats_dim"]) != (image_feats is not None):
             raise ValueError(
                 f"this model was built with image_feats_dim={c['image_feats_dim']}: "
@@ -203,6 +231,28 @@ class LMCNet(nn.Module):
             if f is not None:
                 check_finite_rows(f, m, name)
         xs = masked_fill_rows(xs, m)
+        knn, smoother, knn_mask = self._graph_parts(xs, m, eigvals, eigvecs)
+        if geom_feats is not None:
+            geom_feats = masked_fill_rows(geom_feats, m)
+        if image_feats is not None:
+            image_feats = masked_fill_rows(image_feats, m)
+        if side is not None:
+            side = masked_fill_rows(side, m)
+        heads: dict[int, Tensor] | None = {} if return_heads else None
+        prune = not self.training and bool(c["prune_after"]) and c["prune_threshold"] > 0
+        logits = self._network(xs, knn, smoother, knn_mask, image_feats, geom_feats, side, heads, prune)
+        logits = logits * m.to(logits.dtype)
+        if heads is not None:
+            return logits, {k: v * m.to(v.dtype) for k, v in heads.items()}
+        return logits
+
+    def _graph_parts(
+        self, xs: Tensor, m: Tensor, eigvals: Tensor | None = None, eigvecs: Tensor | None = None
+    ) -> tuple[tuple[Tensor, Tensor | None], Smoother, Tensor | None]:
+        """The LC-Layers' neighbours, the CR-Layers' smoother and the mask they take (None: no
+        padding) for ``xs`` :math:`(B, N, 4)` with real rows ``m``; eigenpairs computed unless given."""
+        c = self.conf
+        b = xs.shape[0]
         knn_mask = None if bool(m.all()) else m
         given = c["spectral"] == "eig" and eigvals is not None and eigvecs is not None
         # the graph and eigenpairs in full precision, also under autocast (bf16-mixed training)
@@ -241,14 +291,7 @@ class LMCNet(nn.Module):
         k_lc = min(c["knn"], knn_idx.shape[-1])
         valid = knn_valid[..., :k_lc]
         knn = (knn_idx[..., :k_lc], None if knn_mask is None and bool(valid.all()) else valid)
-        if geom_feats is not None:
-            geom_feats = masked_fill_rows(geom_feats, m)
-        if image_feats is not None:
-            image_feats = masked_fill_rows(image_feats, m)
-        if side is not None:
-            side = masked_fill_rows(side, m)
-        logits = self._network(xs, knn, smoother, knn_mask, image_feats, geom_feats, side)
-        return logits * m.to(logits.dtype)
+        return knn, smoother, knn_mask
 
     def _network(
         self,
@@ -259,8 +302,41 @@ class LMCNet(nn.Module):
         image_feats: Tensor | None,
         geom_feats: Tensor | None,
         side: Tensor | None = None,
+        heads: dict[int, Tensor] | None = None,
+        prune: bool = False,
     ) -> Tensor:
-        """The layers of Fig. 3 on prepared inputs (no checks, no host synchronisation)."""
+        """The layers of Fig. 3 on prepared inputs (no checks; no host synchronisation unless
+        ``prune``). ``heads``: filled with each pruning head's logits :math:`(B, N)` by block."""
+        f = self._embed(xs, smoother, mask, image_feats, geom_feats, side)
+        cr = self.conf["use_cr"]
+        pruned = None
+        for i, block in enumerate(self.blocks, 1):
+            f = block(f, knn, smoother if cr else None, mask)
+            head = self.prune_heads[str(i)] if str(i) in getattr(self, "prune_heads", {}) else None
+            if head is not None and heads is not None and pruned is None:  # on every row
+                heads[i] = head(f, mask)
+            if head is not None and prune and i == self.conf["prune_after"] and pruned is None:
+                early = heads[i] if heads is not None else head(f, mask)
+                pruned = pruned_inputs(self, xs, f, mask, early)
+                if pruned is not None:
+                    xs, f, mask, knn, smoother, _ = pruned
+        logits = self._predict(f, mask)
+        if pruned is None:
+            return logits
+        idx, packed = pruned[-1]
+        return scatter_rows(early, idx, packed, logits)
+
+    def _embed(
+        self,
+        xs: Tensor,
+        smoother: Smoother,
+        mask: Tensor | None,
+        image_feats: Tensor | None,
+        geom_feats: Tensor | None,
+        side: Tensor | None,
+    ) -> Tensor:
+        """The first ContextNorm's features :math:`(B, d, N)` of the coordinates, the LMF residual
+        of their motion (Eq. 4) and the optional inputs."""
         x = xs.transpose(1, 2)
         motion = x[:, 2:] - x[:, :2]
         eta0 = torch.full((), float(self.conf["eta0"]), dtype=xs.dtype, device=xs.device)
@@ -272,8 +348,9 @@ class LMCNet(nn.Module):
         f = self.geom_cn(self.geom_embed(torch.cat(parts, 1)), mask)
         if image_feats is not None:
             f = f + self.image_cn(self.image_embed(image_feats.transpose(1, 2)), mask)
-        for block in self.blocks:
-            f = block(f, knn, smoother if self.conf["use_cr"] else None, mask)
+        return f
+
+    def _predict(self, f: Tensor, mask: Tensor | None) -> Tensor:
         # float32 logits also under autocast (the losses and thresholds need them)
         return widen(self.predictor(torch.relu(self.predictor_bn(f, mask))).squeeze(1))
 

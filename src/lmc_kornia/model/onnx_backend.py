@@ -196,9 +196,11 @@ class OnnxNetwork:
 
     def supports(self, xs: Tensor) -> bool:
         """Whether items of ``xs`` :math:`(B, N, 4)` can run exported: float32 on the CPU, an
-        eval-mode network (items of at most ``max(knn, k_e)`` rows run eagerly in :meth:`__call__`)."""
+        eval-mode network (items of at most ``max(knn, k_e)`` rows run eagerly in :meth:`__call__`)
+        that does not prune (the exported graph runs every block on every row)."""
         return (
-            xs.device.type == "cpu"
+            not self.net.conf["prune_after"]
+            and xs.device.type == "cpu"
             and xs.dtype == torch.float32
             and self.net.predictor.weight.dtype == torch.float32
             and self.net.predictor.weight.device.type == "cpu"

@@ -3,7 +3,8 @@
 ``loss = L_cls + λ_geom · [step >= geom_loss_start] · L_geom`` with the class-balanced BCE
 and the geometric loss of :mod:`lmc_kornia.training.losses` (λ = 0.5, start at 20k steps in the
 paper), plus ``λ_distill · L_distill`` against a frozen teacher weight when ``distill_from`` is
-set (a smaller network learning a trained one's scores). Validation scores precision, recall
+set (a smaller network learning a trained one's scores), plus ``λ_prune · mean_k L_cls(head_k)``
+for the pruning heads of a network that has them (``model.prune_heads``). Validation scores precision, recall
 and F1, the pose AUC of the weighted 8-point estimate (no RANSAC) and LMF as a reference line.
 """
 
@@ -17,6 +18,7 @@ from typing import Any
 import lightning as L
 import torch
 from torch import Tensor
+from torchmetrics import MeanMetric
 
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
@@ -60,6 +62,11 @@ def _fused_if_supported(factory: Any, params: list[Tensor]) -> torch.optim.Optim
     return factory(params)
 
 
+def _under(name: str, prefix: str) -> bool:
+    """Whether a dotted parameter or module ``name`` lies at or under ``prefix``."""
+    return name == prefix or name.startswith(prefix + ".")
+
+
 class LMCLightningModule(L.LightningModule):
     """Trains :class:`~lmc_kornia.model.LMCNet` on padded batches from any of our DataModules.
 
@@ -75,6 +82,11 @@ class LMCLightningModule(L.LightningModule):
         lmf: options of the LMF reference line (``k_e``, ``eta``, ``threshold``), or None.
         distill_from: a teacher weight (name or path) whose logits the student learns too, or None;
             it must read the same side information. distill_weight: its loss's weight.
+        prune_loss_weight: the weight of the pruning heads' balanced BCE (networks with
+            ``prune_heads``).
+        trainable: train only the parameters whose names start with one of these prefixes (e.g.
+            ``["prune_heads"]``: heads on a trained network); the other layers are frozen and
+            kept in eval mode (their batch-norm statistics stay). None: everything trains.
     """
 
     def __init__(
@@ -94,6 +106,8 @@ class LMCLightningModule(L.LightningModule):
         optimizer: Any = None,
         distill_from: str | None = None,
         distill_weight: float = 1.0,
+        prune_loss_weight: float = 1.0,
+        trainable: list[str] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer"])
@@ -112,6 +126,36 @@ class LMCLightningModule(L.LightningModule):
         # the teacher is not a submodule: neither trained, nor in the checkpoints, nor moved by
         # Lightning (it follows the batch's device in _teacher_logits)
         self._teacher: list[LMCNet] = [] if not distill_from else [self._load_teacher(distill_from)]
+        self.trainable = list(trainable) if trainable is not None else None
+        if self.trainable is not None:
+            names = [k for k, _ in self.net.named_parameters()]
+            for prefix in self.trainable:
+                if not any(_under(k, prefix) for k in names):
+                    raise ValueError(
+                        f"trainable prefix {prefix!r} names no parameter of the model; its top-level "
+                        f"layers: {sorted({k.split('.')[0] for k in names})}"
+                    )
+            for k, p in self.net.named_parameters():
+                p.requires_grad_(any(_under(k, prefix) for prefix in self.trainable))
+            self.train()  # the frozen layers to eval mode (Lightning trains a module as it finds it)
+        heads = [str(k) for k in self.net.conf["prune_heads"]]
+        # the fraction of real rows each head keeps at prune_threshold, and of the inliers
+        self.prune_kept: Any = torch.nn.ModuleDict({h: MeanMetric() for h in heads})
+        self.prune_recall: Any = torch.nn.ModuleDict({h: MeanMetric() for h in heads})
+
+    def train(self, mode: bool = True) -> LMCLightningModule:
+        """As ``nn.Module.train``, with frozen layers (``trainable``) kept in eval mode."""
+        super().train(mode)
+        if mode and self.trainable is not None:
+            for name, mod in self.net.named_modules():
+                inside = any(_under(name, p) for p in self.trainable)
+                above = any(_under(p, name) for p in self.trainable) if name else True
+                if not inside and not above:
+                    mod.eval()
+        return self
+
+    def on_fit_start(self) -> None:
+        self.train(self.training)  # frozen layers in eval mode, whatever was done to the module
 
     def _load_teacher(self, source: str) -> LMCNet:
         from lmc_kornia.refiner import LMCRefiner
@@ -143,7 +187,7 @@ class LMCLightningModule(L.LightningModule):
     def _hp(self) -> Any:
         return self.hparams
 
-    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+    def forward(self, batch: dict[str, Tensor], return_heads: bool = False) -> Any:
         return self.net(
             batch["xs"],
             image_feats=batch.get("image_feats"),
@@ -152,21 +196,35 @@ class LMCLightningModule(L.LightningModule):
             eigvecs=batch.get("eigvecs"),
             mask=batch["mask"],
             side=batch_side(self.net.conf["side_info"], batch),
+            return_heads=return_heads,
         )
 
     def model_step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
         device = batch["xs"].device
-        # validation and test score what inference computes: full precision, whatever the
-        # trainer's precision (bf16-mixed autocasts every step); training's forward autocasts
+        # validation and test score what inference computes (pruning included): full precision,
+        # whatever the trainer's precision (bf16-mixed autocasts every step); training autocasts
+        heads: dict[int, Tensor] = {}
         with full_precision(device) if stage != "train" else contextlib.nullcontext():
-            logits = self(batch)
+            if self.net.conf["prune_heads"]:
+                logits, heads = self(batch, return_heads=True)
+            else:
+                logits = self(batch)
         with full_precision(device):  # the losses in float32 (the 8-point solve needs it)
-            return self._losses(batch, logits, stage)
+            return self._losses(batch, logits, stage, heads)
 
-    def _losses(self, batch: dict[str, Tensor], logits: Tensor, stage: str) -> Tensor:
+    def _losses(
+        self, batch: dict[str, Tensor], logits: Tensor, stage: str, heads: dict[int, Tensor] | None = None
+    ) -> Tensor:
         mask, labels = batch["mask"], batch["labels"]
         loss_cls = balanced_bce(logits, labels, mask)
         loss = loss_cls
+        bs = int(mask.shape[0])
+        if heads:
+            loss_prune = torch.stack([balanced_bce(h, labels, mask) for h in heads.values()]).mean()
+            loss = loss + self._hp.prune_loss_weight * loss_prune
+            self.log(f"{stage}/loss_prune", loss_prune, batch_size=bs, sync_dist=stage != "train")
+            if stage != "train":
+                self._prune_stats(heads, labels, mask)
         has_pose = batch["has_pose"]
         use_geom = (
             self._hp.geom_loss_weight > 0
@@ -182,7 +240,6 @@ class LMCLightningModule(L.LightningModule):
             )
             if stage == "train":
                 loss = loss + self._hp.geom_loss_weight * loss_geom
-        bs = int(mask.shape[0])
         if self._teacher and stage == "train":
             loss_distill = distillation_loss(logits, self._teacher_logits(batch), mask)
             loss = loss + self._hp.distill_weight * loss_distill
@@ -195,6 +252,17 @@ class LMCLightningModule(L.LightningModule):
         if stage != "train":
             self._eval_extras(batch, logits.detach(), stage)
         return loss
+
+    def _prune_stats(self, heads: dict[int, Tensor], labels: Tensor, mask: Tensor) -> None:
+        """Per pair: the share of real rows each head keeps at ``prune_threshold``, and of inliers."""
+        thr = float(torch.logit(torch.tensor(float(self.net.conf["prune_threshold"]))))
+        real, inl = mask.float(), (mask & (labels > 0)).float()
+        for k, h in heads.items():
+            kept = (h.detach() >= thr).float()
+            has = inl.sum(1) > 0
+            self.prune_kept[str(k)].update((kept * real).sum(1) / real.sum(1).clamp(min=1))
+            if bool(has.any()):
+                self.prune_recall[str(k)].update(((kept * inl).sum(1) / inl.sum(1).clamp(min=1))[has])
 
     def _eval_extras(self, batch: dict[str, Tensor], logits: Tensor, stage: str) -> None:
         mask = batch["mask"]
@@ -262,6 +330,11 @@ class LMCLightningModule(L.LightningModule):
                 if coll.update_count:
                     out.update({f"{stage}/{prefix}{k}": float(v) for k, v in coll.compute().items()})
                 coll.reset()
+            for k in self.prune_kept:
+                for name, metric in (("kept", self.prune_kept[k]), ("recall", self.prune_recall[k])):
+                    if metric.update_count:
+                        out[f"{stage}/prune{k}_{name}"] = float(metric.compute())
+                    metric.reset()
             lmf = self.lmf_f1[stage + "_"]
             if int(lmf.pairs):
                 out.update({f"{stage}/lmf_{k}": float(v.reshape(-1)[0]) for k, v in lmf.compute().items()})
@@ -277,7 +350,7 @@ class LMCLightningModule(L.LightningModule):
     def configure_optimizers(self) -> Any:
         hp = self._hp
         factory = self.optimizer_factory or functools.partial(torch.optim.Adam, lr=hp.lr)
-        opt = _fused_if_supported(factory, list(self.parameters()))
+        opt = _fused_if_supported(factory, [p for p in self.parameters() if p.requires_grad])
 
         def schedule(step: int) -> float:
             return step_decay(step, hp.decay_start, hp.decay_every, hp.decay_factor, hp.lr, hp.min_lr)

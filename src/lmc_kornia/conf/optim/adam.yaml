@@ -7,3 +7,5 @@ decay_start: 200000
 decay_every: 20000
 decay_factor: 0.5
 min_lr: 1.0e-5
+# train only the parameters under these name prefixes (e.g. [prune_heads]); the rest frozen, in eval mode
+trainable: null
