@@ -56,3 +56,21 @@ def test_bench_adalam_runs_on_real_pairs_and_reports_ratios(data_dir):
     assert set(out["results"]) == {"nerf_fox_a @ 1 thread(s)", "internet_photos @ 1 thread(s)"}
     for row in out["results"].values():
         assert row["ms_per_pair"]["adalam"] > 0 and row["ratio_to_adalam"]["lmcnet pose-v3"] > 0
+
+
+def test_eval_rotation_scores_every_pruner_at_every_turn_and_ransac_does_not_turn(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.helpers import tiny_cache
+
+    cache = tiny_cache(tmp_path / "c.h5", "pairs")
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "eval_rotation.py"), "--cache", str(cache)]
+    cmd += ["--weights", "pose-v3", "--angles", "0", "90", "--repeats", "1", "--out", str(tmp_path)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    table = json.loads((tmp_path / "rotation_eval.json").read_text())["c"]
+    assert set(table) == {
+        f"{p} @ {a}" for p in ("pose-v3", "ransac alone (mutual)", "ransac alone (all)") for a in (0, 90)
+    }
+    # RANSAC alone is turn-invariant: the same matches, the same pose error up to its draws
+    assert table["ransac alone (all) @ 0"] == pytest.approx(table["ransac alone (all) @ 90"], abs=15)

@@ -33,6 +33,7 @@ WEIGHT_EXPERIMENTS = {
     "pose_v3_fast",
     "pose_v3_lg",
     "pose_v3_prune",
+    "pose_v3_rot",
 }
 
 
@@ -73,6 +74,7 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
             "pose_v3_fast",
             "pose_v3_lg",
             "pose_v3_prune",
+            "pose_v3_rot",
         ):
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES

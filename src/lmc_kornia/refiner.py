@@ -118,7 +118,7 @@ class LMCRefiner(nn.Module):
         return self
 
     def set_pruning(self, after: int | None = None, threshold: float | None = None) -> LMCRefiner:
-        """Adaptive width (weights with pruning heads, e.g. ``pose-v3-fast``): drop the matches
+        """Adaptive width (weights trained with ``model.prune_heads``): drop the matches
         whose head after block ``after`` (0: off) gives a probability below ``threshold``, and run
         the later blocks on the rest (:meth:`LMCNet.set_pruning`); None keeps a setting. Returns ``self``."""
         self.net.set_pruning(after, threshold)

@@ -8,6 +8,7 @@ batch_size: 8
 num_workers: 1
 max_rows: [256, 1024]     # a random subset of at most this many matches per pair, the cap drawn per batch
 mix: {}                   # inputs at every inlier ratio (lmc_kornia.data.pipeline.mix.InlierMix; null: raw putatives)
+roll: null                # in-plane turns of training pairs, e.g. {prob: 0.5, max_deg: 180} (lmc_kornia.data.pipeline.augment)
 synthetic: null           # e.g. {size: 2000, mode: static, n_range: [256, 1024]} mixed into training
 seed: ${oc.select:seed,0}
 val_seed: 0               # regimes of the val/test pairs: the same inputs whatever the run's seed

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, Dataset
 
+from lmc_kornia.data.pipeline.augment import InPlaneRoll
 from lmc_kornia.data.pipeline.base import SplitDataModule
 from lmc_kornia.data.pipeline.cache import LazyFile, cache_normalization, read_cache
 from lmc_kornia.data.pipeline.collate import pad_collate
@@ -38,6 +39,8 @@ class PreparedPairs(LazyFile, Dataset):
             a random regime (raw putatives, ratio test, mutual, clean); evaluation indices take
             a fixed regime per pair (drawn from ``mix_seed`` and the index), so that model
             selection sees every regime too.
+        roll: an :class:`~lmc_kornia.data.pipeline.augment.InPlaneRoll` applied to training draws
+            (``K^{-1}`` caches only; evaluation indices are never rolled).
 
     Raises:
         FileNotFoundError, ValueError, KeyError: naming the file (and the pair and key).
@@ -50,8 +53,10 @@ class PreparedPairs(LazyFile, Dataset):
         max_rows: int | tuple[int, int] | None = None,
         mix: InlierMix | None = None,
         mix_seed: int = 0,
+        roll: InPlaneRoll | None = None,
     ) -> None:
         self.path = Path(path)
+        self.roll = roll
         self.max_rows = _rows_range(max_rows)
         self.mix, self.mix_seed = mix, mix_seed
         with read_cache(self.path) as f:
@@ -78,6 +83,11 @@ class PreparedPairs(LazyFile, Dataset):
                     raise ValueError(
                         f"{self.path}: pairs/{name}/pixels must be (n, 4), got {g['pixels'].shape}"
                     )
+        if roll is not None and self.normalization != "intrinsics":
+            raise ValueError(
+                f"{self.path}: data.roll turns K^-1 coordinates; this cache is "
+                f"{self.normalization!r}-normalised"
+            )
         self.features = features
 
     def __len__(self) -> int:
@@ -119,6 +129,8 @@ class PreparedPairs(LazyFile, Dataset):
         elif "eigvals" in g:
             item["eigvals"] = np.asarray(g["eigvals"], dtype=np.float32)
             item["eigvecs"] = np.asarray(g["eigvecs"], dtype=np.float32)
+        if self.roll is not None and isinstance(i, Draw):
+            self.roll.apply(item, np.random.default_rng([i.seed, i.batch, i.slot, 1]))
         return item
 
     def _rows(self, i: int | Draw, item: dict[str, Any]) -> np.ndarray | None:
@@ -173,6 +185,8 @@ class PreparedDataModule(SplitDataModule):
             pairs (None: every putative, as prepared).
         eig: eigenpair settings (see :func:`~lmc_kornia.data.pad_collate`): computed in the
             data workers for training batches.
+        roll: :class:`~lmc_kornia.data.pipeline.augment.InPlaneRoll` options (``prob``,
+            ``max_deg``) for the training pairs: each image turned in-plane; None: off.
         val_seed: of the validation and test pairs' regimes: fixed apart from ``seed``, so that
             runs with any seed are validated on the same inputs.
 
@@ -194,6 +208,7 @@ class PreparedDataModule(SplitDataModule):
         mix: dict[str, Any] | None = None,
         eig: dict[str, Any] | None = None,
         val_seed: int = 0,
+        roll: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(batch_size, num_workers, seed)
         self.val_seed = val_seed
@@ -209,6 +224,7 @@ class PreparedDataModule(SplitDataModule):
         self.synthetic = dict(synthetic) if synthetic else None
         self.mix = InlierMix.from_dict(dict(mix) if mix is not None else None)
         self.eig = dict(eig) if eig else None
+        self.roll = InPlaneRoll.from_dict(dict(roll) if roll else None)
         norms: dict[str, str] = {}
         for v in self.paths.values():
             for p in _as_list(v) if v else []:
@@ -228,7 +244,9 @@ class PreparedDataModule(SplitDataModule):
                 PreparedPairs(p, self.features, mix=self.mix, mix_seed=self.val_seed) for p in _as_list(path)
             ]
             return evals[0] if len(evals) == 1 else ConcatPairs(evals)
-        parts: list[Dataset] = [PreparedPairs(p, self.features, self.max_rows, mix=self.mix) for p in path]
+        parts: list[Dataset] = [
+            PreparedPairs(p, self.features, self.max_rows, mix=self.mix, roll=self.roll) for p in path
+        ]
         if self.synthetic:
             from lmc_kornia.data.datasets.synthetic import SyntheticConfig
             from lmc_kornia.data.datasets.synthetic_module import SyntheticPairs
