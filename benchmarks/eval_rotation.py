@@ -7,7 +7,8 @@ rolled alike, the labels unchanged). Pruners: each ``--weights`` (its own pre-fi
 threshold), OpenCV RANSAC alone on the mutual subset and on all putatives. The pose comes from
 OpenCV RANSAC (SUN3D preset, threshold 1e-3) on the kept matches, ``--repeats`` draws (seeds
 0..n-1), AUC@5/10/20 averaged over the draws. A rotation-invariant pruner scores the same at
-every angle (RANSAC does, up to its draws).
+every angle (RANSAC does, up to its draws). ``--weights-only`` leaves the RANSAC-alone rows out
+(to select checkpoints).
 
 Usage::
 
@@ -47,6 +48,7 @@ def main() -> None:
     ap.add_argument("--angles", nargs="+", type=float, default=[0, 90, 180])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None, help="a folder for rotation_eval.json")
+    ap.add_argument("--weights-only", action="store_true", help="no RANSAC-alone rows (to select)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     refiners = {Path(w).stem: LMCRefiner.from_pretrained(w) for w in args.weights}
@@ -68,7 +70,9 @@ def main() -> None:
                 x1 = xs[:, 2:] @ z[:2, :2].T
                 xr = np.c_[xs[:, :2], x1]
                 r, t = z @ item["R"].astype(np.float64), z @ item["t"].astype(np.float64)
-                kept = {"ransac alone (mutual)": mutual, "ransac alone (all)": np.ones(len(xs), bool)}
+                kept = {} if args.weights_only else {"ransac alone (mutual)": mutual}
+                if not args.weights_only:
+                    kept["ransac alone (all)"] = np.ones(len(xs), bool)
                 for name, ref in refiners.items():
                     with torch.no_grad():
                         logits = ref.score_normalized(torch.tensor(xr, dtype=torch.float32)[None], **cues)[0]
@@ -82,7 +86,8 @@ def main() -> None:
         for (angle, name), per_seed in errors.items():
             auc = np.mean([pose_auc(e) for e in per_seed], axis=0)
             table.setdefault(label, {})[f"{name} @ {angle:g}"] = [round(100 * float(a), 1) for a in auc]
-        names = list(refiners) + ["ransac alone (mutual)", "ransac alone (all)"]
+        alone = [] if args.weights_only else ["ransac alone (mutual)", "ransac alone (all)"]
+        names = list(refiners) + alone
         print(
             f"\n### {label} ({len(errors[(args.angles[0], names[0])][0])} pairs), AUC@10 by turn of image 1"
         )
