@@ -28,17 +28,17 @@ import torch
 from lmc_kornia import LMCRefiner
 from lmc_kornia.data.pipeline.augment import roll_matrix
 from lmc_kornia.data.pipeline.prepared import PreparedPairs
+from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import OpenCVEstimator
 from lmc_kornia.twoview.metrics import pose_auc
 
 
 def pose_error(res: dict, r: np.ndarray, t: np.ndarray) -> float:
-    """max(rotation, translation-direction) error in degrees; 180 for a failed estimate."""
+    """:func:`~lmc_kornia.twoview.epipolar.pose_error_deg` of an estimate; inf where it failed."""
     if not res["success"]:
-        return 180.0
-    cos_r = np.clip((np.trace(res["R"].T @ r) - 1) / 2, -1, 1)
-    cos_t = abs(float(res["t"] @ t)) / (np.linalg.norm(res["t"]) * np.linalg.norm(t) + 1e-12)
-    return float(max(np.degrees(np.arccos(cos_r)), np.degrees(np.arccos(min(cos_t, 1.0)))))
+        return float("inf")
+    est = (torch.from_numpy(np.asarray(res["R"], np.float64))[None], torch.from_numpy(res["t"])[None])
+    return float(pose_error_deg(*est, torch.from_numpy(r)[None], torch.from_numpy(t)[None])[0])
 
 
 def main() -> None:

@@ -66,16 +66,7 @@ def test_experiment_composes_and_fast_dev_runs(experiment, tmp_path):
     if experiment in WEIGHT_EXPERIMENTS:
         cache = tiny_cache(tmp_path / "c.h5", "detrac" if experiment == "dynamic_v1" else "pairs")
         data = [f"data.train=[{cache}]", f"data.val={cache}", f"data.test={cache}", "data.num_workers=0"]
-        if experiment not in (
-            "pose_sift_v1",
-            "pose_v2",
-            "pose_sift_v2",
-            "pose_v3",
-            "pose_v3_fast",
-            "pose_v3_lg",
-            "pose_v3_prune",
-            "pose_v3_rot",
-        ):
+        if experiment in ("pose_v1", "dynamic_v1"):  # the recipes that mix in synthetic pairs
             data += ["data.synthetic.size=2", "data.synthetic.n_range=[60,80]"]
         tiny = TINY_FILES
         if experiment == "pose_v3_prune":  # heads after blocks 1-3 need four blocks

@@ -54,6 +54,11 @@ def check_prune_conf(heads: Any, after: Any, threshold: Any, num_blocks: int) ->
     check_pruning(after, threshold, heads)
 
 
+def prune_cut(threshold: float) -> float:
+    """The logit below which a head's row is pruned: ``logit(threshold)`` (−inf at 0)."""
+    return float(torch.logit(torch.tensor(float(threshold), dtype=torch.float64)))
+
+
 def survivors(head: Tensor, mask: Tensor | None, threshold: float) -> Tensor | None:
     """The rows :math:`(B, N)` bool that a pruning head's logits ``head`` :math:`(B, N)` keep.
 
@@ -63,8 +68,7 @@ def survivors(head: Tensor, mask: Tensor | None, threshold: float) -> Tensor | N
     """
     b, n = head.shape
     m = torch.ones(b, n, dtype=torch.bool, device=head.device) if mask is None else mask
-    cut = float(torch.logit(torch.tensor(float(threshold), dtype=torch.float64)))
-    keep = m & (head >= cut)
+    keep = m & (head >= prune_cut(threshold))
     real = m.sum(1)
     floor = real.clamp(max=PRUNE_MIN_KEEP)
     if bool((keep.sum(1) < floor).any()):

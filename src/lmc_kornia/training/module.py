@@ -23,6 +23,7 @@ from torchmetrics import MeanMetric
 from lmc_kornia.lmf import laplacian_motion_fitting
 from lmc_kornia.model import LMCNet
 from lmc_kornia.model.ops import full_precision
+from lmc_kornia.model.pruning import prune_cut
 from lmc_kornia.model.side import batch_side, inlier_probabilities
 from lmc_kornia.training.losses import balanced_bce, distillation_loss, geometric_loss
 from lmc_kornia.twoview.epipolar import pose_from_weights
@@ -255,7 +256,7 @@ class LMCLightningModule(L.LightningModule):
 
     def _prune_stats(self, heads: dict[int, Tensor], labels: Tensor, mask: Tensor) -> None:
         """Per pair: the share of real rows each head keeps at ``prune_threshold``, and of inliers."""
-        thr = float(torch.logit(torch.tensor(float(self.net.conf["prune_threshold"]))))
+        thr = prune_cut(self.net.conf["prune_threshold"])
         real, inl = mask.float(), (mask & (labels > 0)).float()
         for k, h in heads.items():
             kept = (h.detach() >= thr).float()

@@ -60,12 +60,10 @@ class InPlaneRoll:
         a0, a1 = self.angles(rng)
         if a0 == 0 and a1 == 0:
             return item
-        z0, z1 = roll_matrix(a0)[:2, :2], roll_matrix(a1)[:2, :2]
+        r0, r1 = roll_matrix(a0), roll_matrix(a1)
         xs = item["xs"]
-        dtype = xs.dtype
-        item["xs"] = np.concatenate([xs[:, :2] @ z0.T, xs[:, 2:] @ z1.T], 1).astype(dtype)
+        item["xs"] = np.concatenate([xs[:, :2] @ r0[:2, :2].T, xs[:, 2:] @ r1[:2, :2].T], 1).astype(xs.dtype)
         if "R" in item:
-            r0, r1 = roll_matrix(a0), roll_matrix(a1)
             r = r1 @ item["R"].astype(np.float64) @ r0.T
             t = r1 @ item["t"].astype(np.float64)
             item["R"], item["t"] = r.astype(np.float32), t.astype(np.float32)
