@@ -10,7 +10,9 @@ rounds (median):
   network) under ``torch.inference_mode``, for each ``--weights``; ``lmcnet <weight> onnxruntime``
   the same with ``backend="onnxruntime"`` (the network in onnxruntime; ``--backends``), and
   ``... prefilter=none`` with every match scored (``--prefilters``; the default ``auto`` scores
-  the mutual nearest neighbours only for weights that read the mutual flag).
+  the mutual nearest neighbours only for weights that read the mutual flag); ``--turn-search``
+  adds ``... turn search``: each weight and backend with ``turn_search=True`` (four turns of
+  image 1 scored, :mod:`lmc_kornia.model.turns`).
 
 Pairs: ``nerf_fox_a`` (its first ``--pairs`` pairs; about 20 % inliers) and the internet-photo
 training scenes of ``train_scenes`` (``pt_brandenburg_gate_nerfw14``, ``vggsfm_british_museum``:
@@ -115,6 +117,7 @@ def main() -> None:
     backends = ["torch", "onnxruntime"]
     ap.add_argument("--backends", nargs="+", default=backends, choices=backends)
     ap.add_argument("--prefilters", nargs="+", default=["auto"], choices=["auto", "none", "mutual"])
+    ap.add_argument("--turn-search", action="store_true", help="add each weight with turn_search=True")
     args = ap.parse_args()
     tune_malloc()
     sets = _sets(Path(args.data), args.pairs)
@@ -126,6 +129,9 @@ def main() -> None:
                 refiner = LMCRefiner.from_pretrained(w, backend=backend, prefilter=pre).eval()
                 name = f"lmcnet {w}" + ("" if backend == "torch" else f" {backend}")
                 methods[name + ("" if pre == "auto" else f" prefilter={pre}")] = _lmcnet(refiner)
+            if args.turn_search:
+                refiner = LMCRefiner.from_pretrained(w, backend=backend, turn_search=True).eval()
+                methods[name + " turn search"] = _lmcnet(refiner)
     result: dict = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,

@@ -9,7 +9,8 @@ Sets: ``nerf_fox_a`` and ``kitti_odometry_00_first5`` (``pairs_file=``, the regi
 ``matching.matcher``), and the held-back validation scenes of the v3 recipe (``--val``: caches of
 ``python -m lmc_kornia.prepare source=scenes``, the regime by ``data.mix``; ``--val-internet``: its
 internet-photo scene alone). A weight named ``<weight>@<prefilter>`` runs with
-``lmcnet_prefilter=<prefilter>`` (``none``, ``mutual``; a plain name: ``auto``). Writes
+``lmcnet_prefilter=<prefilter>`` (``none``, ``mutual``; a plain name: ``auto``); one ending in
+``+turns`` (``pose-v3+turns``) with ``lmcnet_turn_search=true``. Writes
 ``<out>/regimes_eval.json`` and ``.md`` (AUC@10, and the spread max - min over the three regimes
 per pruner) and prints the table. ``--lightglue`` adds the regime ``lightglue`` on the image sets:
 DISK (2048 keypoints, images resized to a 1024 px long side) + LightGlue with its default filter
@@ -128,12 +129,13 @@ def main() -> None:
                 overrides = [*given, *sel, *common, f"pruners=[{','.join(base)}]", f"name={tag}"]
                 res = {p: _metrics(r) for p, r in _run(tag, overrides, runs, args.reuse).items()}
             for spec in args.weights:
-                w, _, pre = spec.partition("@")
-                label = Path(w).stem + (f"@{pre}" if pre else "")
+                turns = spec.endswith("+turns")
+                w, _, pre = spec.removesuffix("+turns").partition("@")
+                label = Path(w).stem + (f"@{pre}" if pre else "") + ("+turns" if turns else "")
                 r = _run(
                     f"{tag}_{label}",
                     [*given, *sel, *common, "pruners=[lmcnet]", f"checkpoint={w}", f"name={tag}"]
-                    + [f"lmcnet_prefilter={pre or 'auto'}"],
+                    + [f"lmcnet_prefilter={pre or 'auto'}", f"lmcnet_turn_search={str(turns).lower()}"],
                     runs,
                     args.reuse,
                 )

@@ -8,7 +8,8 @@ threshold), OpenCV RANSAC alone on the mutual subset and on all putatives. The p
 OpenCV RANSAC (SUN3D preset, threshold 1e-3) on the kept matches, ``--repeats`` draws (seeds
 0..n-1), AUC@5/10/20 averaged over the draws. A rotation-invariant pruner scores the same at
 every angle (RANSAC does, up to its draws). ``--weights-only`` leaves the RANSAC-alone rows out
-(to select checkpoints).
+(to select checkpoints). ``--turn-search`` adds each weight with ``turn_search=True``
+(:mod:`lmc_kornia.model.turns`) as ``<weight> + turn search``.
 
 Usage::
 
@@ -49,9 +50,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None, help="a folder for rotation_eval.json")
     ap.add_argument("--weights-only", action="store_true", help="no RANSAC-alone rows (to select)")
+    ap.add_argument("--turn-search", action="store_true", help="also each weight with turn_search=True")
     args = ap.parse_args()
     torch.set_num_threads(1)
     refiners = {Path(w).stem: LMCRefiner.from_pretrained(w) for w in args.weights}
+    if args.turn_search:
+        refiners |= {
+            f"{k} + turn search": LMCRefiner.from_pretrained(w, turn_search=True)
+            for k, w in zip(list(refiners), args.weights, strict=True)
+        }
     table: dict[str, dict[str, list[float]]] = {}
     for cache in args.cache:
         ds = PreparedPairs(cache)

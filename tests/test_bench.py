@@ -50,12 +50,14 @@ def test_bench_adalam_runs_on_real_pairs_and_reports_ratios(data_dir):
 
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_adalam.py"), "--data", str(data_dir)]
     cmd += ["--pairs", "1", "--rounds", "1", "--threads", "1", "--weights", "pose-v3", "--backends", "torch"]
+    cmd += ["--turn-search"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout)
     assert set(out["results"]) == {"nerf_fox_a @ 1 thread(s)", "internet_photos @ 1 thread(s)"}
     for row in out["results"].values():
         assert row["ms_per_pair"]["adalam"] > 0 and row["ratio_to_adalam"]["lmcnet pose-v3"] > 0
+        assert row["ratio_to_adalam"]["lmcnet pose-v3 turn search"] > 0
 
 
 def test_eval_rotation_scores_every_pruner_at_every_turn_and_ransac_does_not_turn(tmp_path):
@@ -67,10 +69,9 @@ def test_eval_rotation_scores_every_pruner_at_every_turn_and_ransac_does_not_tur
     cache = tiny_cache(tmp_path / "c.h5", "pairs")
     cmd = [sys.executable, str(ROOT / "benchmarks" / "eval_rotation.py"), "--cache", str(cache)]
     cmd += ["--weights", "pose-v3", "--angles", "0", "90", "--repeats", "1", "--out", str(tmp_path)]
-    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run([*cmd, "--turn-search"], check=True, capture_output=True, text=True, timeout=300)
     table = json.loads((tmp_path / "rotation_eval.json").read_text())["c"]
-    assert set(table) == {
-        f"{p} @ {a}" for p in ("pose-v3", "ransac alone (mutual)", "ransac alone (all)") for a in (0, 90)
-    }
+    pruners = ("pose-v3", "pose-v3 + turn search", "ransac alone (mutual)", "ransac alone (all)")
+    assert set(table) == {f"{p} @ {a}" for p in pruners for a in (0, 90)}
     # RANSAC alone is turn-invariant: the same matches, the same pose error up to its draws
     assert table["ransac alone (all) @ 0"] == pytest.approx(table["ransac alone (all) @ 90"], abs=15)

@@ -155,3 +155,15 @@ def test_pose_v3_in_onnxruntime_keeps_the_eager_inliers_on_a_real_pair(data_dir,
     torch.testing.assert_close(b["inlier_logits"], a["inlier_logits"], atol=5e-4, rtol=1e-4)
     n = len(data["keypoints0"])
     assert (a["inliers"] != b["inliers"]).float().mean() < 0.005 and 0 < int(a["inliers"].sum()) < n
+
+
+def test_onnxruntime_backend_runs_the_turn_search_as_eager(pair):
+    eager, onnx = pair
+    eager.turn_search = onnx.turn_search = True
+    k0, k1, cues = _inputs()
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[1, 150:] = False
+    a, turns_a = eager.score(k0, k1, mask, K0=K, K1=K, **cues, return_turns=True)
+    b, turns_b = onnx.score(k0, k1, mask, K0=K, K1=K, **cues, return_turns=True)
+    torch.testing.assert_close(b, a, atol=2e-4, rtol=1e-4)
+    assert torch.equal(turns_a, turns_b) and turns_a.shape == (2,)

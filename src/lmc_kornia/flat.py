@@ -52,6 +52,26 @@ class FlatLayout:
         """:math:`(B, N, ...)` → the rows :math:`(NC, ...)` in the flat order."""
         return x[self.item, self.pos]
 
+    def pad_rows(self, data: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Tensor]:
+        """:meth:`pad` of each of ``keys`` given in ``data`` (per-match rows :math:`(NC, ...)`);
+        ValueError naming a key whose value is not a tensor of ``NC`` rows."""
+        nc, out = len(self.item), {}
+        for key in keys:
+            if data.get(key) is None:
+                continue
+            v = data[key]
+            if not isinstance(v, Tensor) or v.shape[0] != nc:
+                shape = tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__
+                raise ValueError(f"{key} must have {nc} rows (NC), one per match, got {shape}")
+            out[key] = self.pad(v)
+        return out
+
+    def per_id(self, x: Tensor) -> Tensor:
+        """Values :math:`(B,)` of the items with matches → ``(n_ids,)``, zeros for the rest."""
+        out = x.new_zeros(self.n_ids)
+        out[self.ids.to(x.device)] = x
+        return out
+
     def per_item(self, data: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
         """``data[key]`` for the items that have matches (rows ``ids`` of a per-item tensor; one row
         or a non-tensor kept); ValueError for a row count neither 1 nor ``n_ids``."""

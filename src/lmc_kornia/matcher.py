@@ -16,8 +16,6 @@ import torch
 from kornia.feature import (
     DescriptorMatcher,
     get_laf_center,
-    get_laf_orientation,
-    get_laf_scale,
     match_mnn,
     match_nn,
     match_smnn,
@@ -26,7 +24,7 @@ from kornia.feature import (
 from torch import Tensor, nn
 
 from lmc_kornia.checks import CHECKS
-from lmc_kornia.model.features import SIFT_STATS, features_for_matches
+from lmc_kornia.model.features import SIFT_STATS, features_for_matches, kornia_sift_attributes
 from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
 
@@ -62,6 +60,8 @@ class LMCMatcher(nn.Module):
         pseudo_focal: K from the image size for ``K^{-1}`` weights without intrinsics.
         backend: :meth:`LMCRefiner.set_backend`'s (``"torch"`` or ``"onnxruntime"``) for a named
             weight; a given refiner keeps its own.
+        turn_search: :class:`LMCRefiner`'s (image 2 turned back by 0/90/180/270°, the most
+            confident turn kept); None: a given refiner's own setting, else off.
 
     Example:
         >>> matcher = LMCMatcher(LMCRefiner(channels=8, clusters=4, num_blocks=1, k_e=4))
@@ -81,6 +81,7 @@ class LMCMatcher(nn.Module):
         threshold: float | None = None,
         pseudo_focal: float = 1.0,
         backend: str = "torch",
+        turn_search: bool | None = None,
     ) -> None:
         super().__init__()
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
@@ -94,6 +95,8 @@ class LMCMatcher(nn.Module):
         self.refiner = refiner
         if threshold is not None:
             self.refiner.threshold = float(threshold)
+        if turn_search is not None:
+            self.refiner.turn_search = bool(turn_search)
         self.matcher = DescriptorMatcher(match_mode, th)
         self.pseudo_focal = pseudo_focal
         self.eval()
@@ -184,21 +187,11 @@ class LMCMatcher(nn.Module):
                 raise ValueError("an image-normalised weight needs hw1/hw2 as (H, W)")
             data.update(hw0=hw1, hw1=hw2)
         if self.refiner.net.conf.get("image_feats_dim"):
-            mean_resp = SIFT_STATS["response"][0]
             attrs = []
             for laf, desc, resp in ((lafs1, desc1, responses1), (lafs2, desc2, responses2)):
-                n = desc.shape[0]
-                attrs.append(
-                    {
-                        "response": resp if resp is not None else torch.full((n,), mean_resp, device=dev),
-                        "size": 2.0 * get_laf_scale(laf)[0, :, 0, 0],
-                        "angle": get_laf_orientation(laf)[0, :, 0],
-                        # at OpenCV's norm, as the reference statistics (and kornia_sift_attributes)
-                        "desc": desc.float()
-                        * SIFT_STATS["desc_norm"][0]
-                        / desc.float().norm(dim=1, keepdim=True).clamp_min(1e-12),
-                    }
-                )
+                if resp is None:
+                    resp = torch.full((desc.shape[0],), SIFT_STATS["response"][0], device=dev)
+                attrs.append(kornia_sift_attributes(laf, resp[None], desc[None]))
             data["image_feats"], data["geom_feats"] = features_for_matches(attrs[0], attrs[1], i0, i1)
         if dm is not None:  # the weight reads the descriptors' evidence
             ratio, mutual = descriptor_cues(desc1, desc2, idxs, dm)

@@ -8,7 +8,6 @@ It returns a kornia matcher's flat dict with ``inlier_logits``, ``inlier_probs``
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from lmc_kornia.model.side import (
     resolve_prefilter,
     side_tensor,
 )
+from lmc_kornia.model.turns import search_turns, shared_eigenpairs
 from lmc_kornia.model.weights import (
     FORMAT_VERSION,
     check_checkpoint,
@@ -53,6 +53,9 @@ class LMCRefiner(nn.Module):
         backend: ``"torch"`` or ``"onnxruntime"`` (:meth:`set_backend`).
         prefilter: ``"auto"`` (``"mutual"`` for weights reading the mutual flag), ``"none"`` or
             ``"mutual"``: only mutual matches are scored, the rest get logit -10.
+        turn_search: score image 1 turned back by 0/90/180/270° and keep the most confident
+            turn per pair (photos whose EXIF orientation was not applied;
+            :mod:`lmc_kornia.model.turns`): the network runs on four copies of each pair.
         **model_conf: :class:`~lmc_kornia.model.LMCNet` options (ignored with ``pretrained``).
 
     Example:
@@ -70,6 +73,7 @@ class LMCRefiner(nn.Module):
         normalization: str = "intrinsics",
         backend: str = "torch",
         prefilter: str = "auto",
+        turn_search: bool = False,
         **model_conf: Any,
     ) -> None:
         super().__init__()
@@ -95,6 +99,7 @@ class LMCRefiner(nn.Module):
         self.eval()
         self.set_backend(backend)
         self.prefilter = resolve_prefilter(prefilter, self.net.conf["side_info"])
+        self.turn_search = bool(turn_search)
 
     def set_backend(self, backend: str, cache_dir: str | os.PathLike | None = None) -> LMCRefiner:
         """Run inference eagerly (``"torch"``) or in onnxruntime; returns ``self``.
@@ -133,10 +138,12 @@ class LMCRefiner(nn.Module):
         device: str | torch.device | None = None,
         backend: str = "torch",
         prefilter: str = "auto",
+        turn_search: bool = False,
     ) -> LMCRefiner:
         """Load a named weight (``pose-v3`` or ``pose_v3``), our checkpoint or the authors'; strict.
 
-        ``device=`` moves it there after loading; ``backend=``, ``prefilter=``: the constructor's.
+        ``device=`` moves it there after loading; ``backend=``, ``prefilter=``, ``turn_search=``:
+        the constructor's.
 
         Raises:
             ValueError: an unknown name (listing the known ones), a file of neither format, or
@@ -150,6 +157,7 @@ class LMCRefiner(nn.Module):
         ref = cls.from_checkpoint_dict(ckpt, source=str(src))
         ref = ref.to(device) if device is not None else ref
         ref.prefilter = resolve_prefilter(prefilter, ref.net.conf["side_info"])
+        ref.turn_search = bool(turn_search)
         return ref.set_backend(backend)
 
     @staticmethod
@@ -166,7 +174,7 @@ class LMCRefiner(nn.Module):
             nn.Module.__init__(ref)
             ref.net = LMCNet.from_official_checkpoint(ckpt, source=source)
             ref.threshold, ref.normalization = 0.95, "intrinsics"
-            ref.backend, ref._onnx, ref.prefilter = "torch", None, "none"
+            ref.backend, ref._onnx, ref.prefilter, ref.turn_search = "torch", None, "none", False
             ref.meta = {"source": source, "format": "official"}
             return ref.eval()
         cfg = ckpt["config"]
@@ -218,13 +226,7 @@ class LMCRefiner(nn.Module):
         hw1: Any = None,
     ) -> Tensor:
         """Pixels :math:`(B, N, 2)` x2 → network input :math:`(B, N, 4)` (see module docstring)."""
-        n0, n1, kind = normalize_pixels(kpts0, kpts1, K0, K1, hw0, hw1, self.normalization)
-        if kind != self.normalization:
-            warnings.warn(
-                f"this LMCRefiner was trained with {self.normalization!r} normalisation but got "
-                f"{'K0/K1' if kind == 'intrinsics' else 'hw0/hw1'} ({kind!r}); results may be poor",
-                stacklevel=3,
-            )
+        n0, n1, _ = normalize_pixels(kpts0, kpts1, K0, K1, hw0, hw1, self.normalization, warn=True)
         return torch.cat([n0, n1], -1).to(kpts0.dtype)
 
     def score(
@@ -242,7 +244,8 @@ class LMCRefiner(nn.Module):
         ratio: Tensor | None = None,
         mutual: Tensor | None = None,
         match_scores: Tensor | None = None,
-    ) -> Tensor:
+        return_turns: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Inlier logits of padded batches of matches.
 
         Args:
@@ -253,6 +256,8 @@ class LMCRefiner(nn.Module):
             ratio, mutual, match_scores: side information :math:`(B, N)` for weights trained
                 with it (``net.conf["side_info"]``): Lowe's ``d1/d2``, the mutual flag, or a
                 learned matcher's confidence in [0, 1]; coordinates-only weights ignore them.
+            return_turns: also return ``turn1`` :math:`(B,)`, the turn of image 1 in degrees that
+                ``turn_search`` found (:func:`~lmc_kornia.model.turns.search_turns`; 0 without it).
 
         Returns:
             :math:`(B, N)` logits (0 on padding, -10 where the pre-filter dropped a row); any
@@ -268,12 +273,13 @@ class LMCRefiner(nn.Module):
         check_finite_rows(kpts0, m, "kpts0")
         check_finite_rows(kpts1, m, "kpts1")
         if kpts0.shape[1] == 0:
-            return kpts0.new_zeros(kpts0.shape[:2])
+            empty = kpts0.new_zeros(kpts0.shape[:2])
+            return (empty, empty.new_zeros(empty.shape[0], dtype=torch.long)) if return_turns else empty
         k0 = torch.where(m[..., None], kpts0, torch.zeros_like(kpts0))
         k1 = torch.where(m[..., None], kpts1, torch.zeros_like(kpts1))
         xs = self.normalize(k0, k1, K0, K1, hw0, hw1)
         cues = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
-        return self.score_normalized(xs, mask, image_feats, geom_feats, **cues)
+        return self.score_normalized(xs, mask, image_feats, geom_feats, **cues, return_turns=return_turns)
 
     def score_normalized(
         self,
@@ -285,11 +291,32 @@ class LMCRefiner(nn.Module):
         ratio: Tensor | None = None,
         mutual: Tensor | None = None,
         match_scores: Tensor | None = None,
-    ) -> Tensor:
+        return_turns: bool = False,
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """:meth:`score` of :math:`(B, N, 4)` correspondences already in the weight's coordinates
-        (``normalization``), with no pixel checks: :math:`(B, N)` logits."""
-        m = check_mask(mask, xs)
+        (``normalization``), with no pixel checks: :math:`(B, N)` logits (and ``turn1``)."""
+        check_mask(mask, xs)
         given = {"ratio": ratio, "mutual": mutual, "match_scores": match_scores}
+        if self.turn_search:
+            logits, turns = search_turns(self._score_upright, xs, mask, image_feats, geom_feats, **given)
+        else:
+            logits = self._score_upright(xs, mask, image_feats, geom_feats, **given)
+            turns = torch.zeros(xs.shape[0], dtype=torch.long, device=xs.device)
+        return (logits, turns) if return_turns else logits
+
+    def _score_upright(
+        self,
+        xs: Tensor,
+        mask: Tensor | None,
+        image_feats: Tensor | None,
+        geom_feats: Tensor | None,
+        shared: int = 1,
+        **given: Tensor | None,
+    ) -> Tensor:
+        """:meth:`score_normalized` with image 1 as given: the pre-filter, then the network.
+        ``shared``: the batch is that many copies of its first ``B / shared`` items turned
+        (:func:`~lmc_kornia.model.turns.search_turns`), which share one graph."""
+        m = check_mask(mask, xs)
         if self.net.conf["image_feats_dim"] and image_feats is None:
             raise ValueError(
                 "this is an LMCNet-F weight: it needs the descriptor features image_feats/geom_feats; "
@@ -301,24 +328,25 @@ class LMCRefiner(nn.Module):
         grad = any(t.requires_grad for t in (xs, image_feats, geom_feats) if isinstance(t, Tensor))
         inputs = {"image_feats": image_feats, "geom_feats": geom_feats, "side": side}
         if keep is m:
-            return self._logits(xs, mask, grad, **inputs)
+            return self._logits(xs, mask, grad, shared, **inputs)
         idx, packed = pack_rows(keep)
         out = torch.where(m, PREFILTERED_LOGIT, 0.0).to(xs.dtype)
         if idx.shape[1] == 0:
             return out
         packed_inputs = {k: gather_rows(t, idx, packed) for k, t in inputs.items()}
-        logits = self._logits(gather_rows(xs, idx, packed), packed, grad, **packed_inputs)
+        logits = self._logits(gather_rows(xs, idx, packed), packed, grad, shared, **packed_inputs)
         return scatter_rows(out, idx, packed, logits)
 
-    def _logits(self, xs: Tensor, mask: Tensor | None, grad: bool, **inputs: Tensor | None) -> Tensor:
-        """The network's logits :math:`(B, N)`, in onnxruntime where the backend and inputs allow."""
+    def _logits(self, xs: Tensor, mask: Tensor | None, grad: bool, shared: int = 1, **inputs: Any) -> Tensor:
+        """The network's logits :math:`(B, N)`, in onnxruntime where the backend and inputs allow;
+        the graph of ``shared`` copies (:meth:`_score_upright`) is solved once."""
         if self.training or grad:
             return self.net(xs, mask=mask, **inputs)
         # no autograd graph at inference (at N = 20000: 0.4 instead of 2.7 GB peak)
         with torch.no_grad():
             if self._onnx is not None and self._onnx.supports(xs):
-                return self._onnx(xs, mask, **inputs)
-            return self.net(xs, mask=mask, **inputs)
+                return self._onnx(xs, mask, **inputs, shared=shared)
+            return self.net(xs, mask=mask, **inputs, **shared_eigenpairs(self.net, xs, mask, shared))
 
     def export_inputs(self, data: dict[str, Any]) -> tuple[Tensor, ...]:
         """The exported network's inputs for one pair of :meth:`forward`'s dict."""
@@ -339,42 +367,29 @@ class LMCRefiner(nn.Module):
 
         Returns:
             a new dict: every input key plus ``inlier_logits``, ``inlier_probs``, ``inliers``
-            (bool), all :math:`(NC,)`.
+            (bool), all :math:`(NC,)`; with ``turn_search``, ``turn1`` :math:`(B,)` degrees per item.
         """
         k0, k1, bidx = flat_matches(data)
         nc = k0.shape[0]
         out = dict(data)
         if nc == 0:
-            out["inlier_logits"] = k0.new_zeros(0)
-            out["inlier_probs"] = k0.new_zeros(0)
+            out.update(inlier_logits=k0.new_zeros(0), inlier_probs=k0.new_zeros(0))
             out["inliers"] = torch.zeros(0, dtype=torch.bool, device=k0.device)
+            if self.turn_search:
+                out["turn1"] = torch.zeros(0, dtype=torch.long, device=k0.device)
             return out
         if bool((bidx < 0).any()):
             raise ValueError("batch_indexes must be >= 0")
         layout = FlatLayout.of(bidx)
         per_item = layout.per_item(data, ("K0", "K1", "hw0", "hw1"))
-        pad = layout.pad
-        feats = {}
-        for key in ("image_feats", "geom_feats", *SIDE_CHANNELS):
-            if data.get(key) is not None:
-                v = data[key]
-                if not isinstance(v, Tensor) or v.shape[0] != nc:
-                    shape = tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__
-                    raise ValueError(f"{key} must have {nc} rows (NC), one per match, got {shape}")
-                feats[key] = pad(v)
-        logits = self.score(
-            pad(k0),
-            pad(k1),
-            layout.mask,
-            K0=per_item["K0"],
-            K1=per_item["K1"],
-            hw0=per_item["hw0"],
-            hw1=per_item["hw1"],
-            **feats,
-        )
+        feats = layout.pad_rows(data, ("image_feats", "geom_feats", *SIDE_CHANNELS))
+        pad0, pad1 = layout.pad(k0), layout.pad(k1)
+        logits, turns = self.score(pad0, pad1, layout.mask, **per_item, **feats, return_turns=True)
         flat = layout.unpad(logits).to(k0.dtype)  # the input's floating dtype, as kornia's modules
         probs = self.probabilities(flat)
         out["inlier_logits"] = flat
         out["inlier_probs"] = probs
         out["inliers"] = probs > self.threshold
+        if self.turn_search:
+            out["turn1"] = layout.per_id(turns)
         return out

@@ -34,7 +34,9 @@ def run(cfg: DictConfig) -> dict[str, int]:
             raise ValueError(f"hloc_filter needs {key}=<path> (features, matches, pairs, output)")
     if cfg.threshold is not None and not 0.0 <= float(cfg.threshold) <= 1.0:
         raise ValueError(f"threshold is on the inlier probability and must be in [0, 1], got {cfg.threshold}")
-    refiner = LMCRefiner.from_pretrained(cfg.checkpoint, backend=cfg.backend, prefilter=cfg.prefilter)
+    refiner = LMCRefiner.from_pretrained(
+        cfg.checkpoint, backend=cfg.backend, prefilter=cfg.prefilter, turn_search=cfg.turn_search
+    )
     if cfg.threshold is not None:
         refiner.threshold = float(cfg.threshold)
     cameras = read_cameras(cfg.cameras) if cfg.cameras else None

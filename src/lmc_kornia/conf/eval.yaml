@@ -16,6 +16,7 @@ pruners: [none, lmf, lmcnet]
 checkpoint: pose-v2
 lmcnet_threshold: null    # null: the checkpoint's threshold
 lmcnet_prefilter: auto    # auto: mutual for weights that read the mutual flag (pose-v3) | none | mutual
+lmcnet_turn_search: false # true: image 2 also scored turned back by 90/180/270 deg, the most confident turn kept (4x the work)
 pseudo_focal: 1.0         # K^{-1} models on pairs without intrinsics: K with focal this x the long side
 device: auto              # where lmcnet and adalam run: auto (CUDA when available, else cpu) | cpu | cuda | cuda:<i>
 matching:

@@ -111,8 +111,10 @@ def kornia_sift_attributes(lafs: Tensor, responses: Tensor, descs: Tensor) -> di
         lafs: :math:`(1, M, 2, 3)`; responses: :math:`(1, M)`; descs: :math:`(1, M, 128)`.
 
     The LAF scale (kornia: half the region side) is mapped to OpenCV's diameter-like size
-    by a factor 2, and the unit-norm descriptors are rescaled to OpenCV's mean norm (512);
-    see the module docstring for why these are approximations.
+    by a factor 2, the LAF orientation to OpenCV's angle (kornia's turns the other way: an image
+    turned by ``np.rot90`` changes OpenCV's angles by -90° and kornia's by +90°), and the
+    unit-norm descriptors are rescaled to OpenCV's mean norm (512); see the module docstring
+    for why these are approximations.
     """
     from kornia.feature import get_laf_center, get_laf_orientation, get_laf_scale
 
@@ -120,7 +122,7 @@ def kornia_sift_attributes(lafs: Tensor, responses: Tensor, descs: Tensor) -> di
         "xy": get_laf_center(lafs)[0],
         "response": responses[0].float(),
         "size": 2.0 * get_laf_scale(lafs)[0, :, 0, 0],
-        "angle": get_laf_orientation(lafs)[0, :, 0],
+        "angle": torch.remainder(-get_laf_orientation(lafs)[0, :, 0], 360.0),
         "desc": descs[0].float()
         * SIFT_STATS["desc_norm"][0]
         / descs[0].float().norm(dim=1, keepdim=True).clamp_min(1e-12),

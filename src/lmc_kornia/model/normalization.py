@@ -10,6 +10,7 @@ A model only works on the normalisation it was trained with; its checkpoint reco
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import torch
@@ -66,11 +67,13 @@ def normalize_pixels(
     hw0: Any = None,
     hw1: Any = None,
     expected: str = "intrinsics",
+    warn: bool = False,
 ) -> tuple[Tensor, Tensor, str]:
     """Both images' pixels :math:`(B, N, 2)` normalised in float64 and the kind used.
 
     ``K0``/``K1`` :math:`(B, 3, 3)` or :math:`(3, 3)` give ``"intrinsics"``, else ``hw0``/``hw1``
-    (``(H, W)`` or :math:`(B, 2)`) give ``"image"``.
+    (``(H, W)`` or :math:`(B, 2)`) give ``"image"``. ``warn``: a warning where that kind is not
+    ``expected`` (a weight fed the other normalisation).
 
     Raises:
         ValueError: only one of ``K0``/``K1``, neither intrinsics nor image sizes (the message
@@ -95,5 +98,11 @@ def normalize_pixels(
         raise ValueError(
             "LMCRefiner needs intrinsics K0/K1 (B, 3, 3) or image sizes hw0/hw1 as (H, W) "
             f"to normalise pixel coordinates; this model expects {expected!r}"
+        )
+    if warn and kind != expected:
+        warnings.warn(
+            f"this LMCRefiner was trained with {expected!r} normalisation but got "
+            f"{'K0/K1' if kind == 'intrinsics' else 'hw0/hw1'} ({kind!r}); results may be poor",
+            stacklevel=4,
         )
     return n0, n1, kind

@@ -207,9 +207,10 @@ class OnnxNetwork:
             and not self.net.training
         )
 
-    def _run(self, xs: Tensor, extra: dict[str, Tensor]) -> Tensor:
+    def _run(self, xs: Tensor, extra: dict[str, Tensor], graph: tuple[Tensor, ...] | None = None) -> Tensor:
         self._refresh()
-        feeds = dict(zip(("xs", "knn_idx", "eigvals", "eigvecs"), (xs, *graph_inputs(self.net, xs))))
+        graph = graph_inputs(self.net, xs) if graph is None else graph
+        feeds = dict(zip(("xs", "knn_idx", "eigvals", "eigvecs"), (xs, *graph)))
         feeds.update(extra)
         sess = self._session()
         arrays = {i.name: np.ascontiguousarray(feeds[i.name].numpy()) for i in sess.get_inputs()}
@@ -222,26 +223,36 @@ class OnnxNetwork:
         image_feats: Tensor | None = None,
         geom_feats: Tensor | None = None,
         side: Tensor | None = None,
+        shared: int = 1,
     ) -> Tensor:
         """Logits :math:`(B, N)` (0 on padding) as ``net(xs, ..., mask=mask, side=side)``.
 
         Items whose real rows number at most ``max(knn, k_e)`` run in ``net`` eagerly; a padded
-        batch runs item by item on its real rows (the exported graph has no mask).
+        batch runs item by item on its real rows (the exported graph has no mask). ``shared``:
+        the batch is that many turned copies of its first ``B / shared`` items, whose graph
+        (neighbours, eigenpairs) they share (:func:`~lmc_kornia.model.turns.search_turns`).
         """
         given = {"image_feats": image_feats, "geom_feats": geom_feats, "side": side}
         names = extra_inputs(self.net)
         small = max(self.net.conf["knn"], self.net.conf["k_e"])
         b, n = xs.shape[:2]
+        first = b // max(shared, 1)
         if mask is None or bool(mask.all()):
             if n > small:
-                return self._run(xs, {k: given[k].to(xs.dtype) for k in names})
+                graph = graph_inputs(self.net, xs[:first])
+                if shared > 1:
+                    graph = tuple(t.repeat(shared, *[1] * (t.dim() - 1)) for t in graph)
+                return self._run(xs, {k: given[k].to(xs.dtype) for k in names}, graph)
             return self.net(xs, image_feats=image_feats, geom_feats=geom_feats, side=side)
         out = xs.new_zeros(b, n)
+        graphs: dict[int, tuple[Tensor, ...]] = {}
         for i in range(b):
             rows = mask[i]
             if int(rows.sum()) > small:
                 item = {k: given[k][i : i + 1, rows].to(xs.dtype) for k in names}
-                out[i, rows] = self._run(xs[i : i + 1, rows], item)[0]
+                if i < first:
+                    graphs[i] = graph_inputs(self.net, xs[i : i + 1, rows])
+                out[i, rows] = self._run(xs[i : i + 1, rows], item, graphs[i % first])[0]
             elif bool(rows.any()):
                 one = {k: (v[i : i + 1, rows] if v is not None else None) for k, v in given.items()}
                 out[i, rows] = self.net(xs[i : i + 1, rows], **one)[0]

@@ -261,7 +261,7 @@ class LMCNetPruner(Pruner):
     The coordinates are normalised as the checkpoint expects where the record allows; a K^{-1}
     model on pairs without intrinsics gets a plausible K (focal ``pseudo_focal`` x the long side;
     None: warn and feed the record's coordinates as they are). ``threshold``: None for the
-    checkpoint's.
+    checkpoint's; ``prefilter``, ``turn_search``: :class:`~lmc_kornia.LMCRefiner`'s.
     """
 
     name = "lmcnet"
@@ -273,6 +273,7 @@ class LMCNetPruner(Pruner):
         pseudo_focal: float | None = 1.0,
         device: Any = "cpu",
         prefilter: str = "auto",
+        turn_search: bool = False,
     ) -> None:
         if not checkpoint:
             raise ValueError(
@@ -283,7 +284,8 @@ class LMCNetPruner(Pruner):
                 f"lmcnet_threshold is on the inlier probability and must be in [0, 1], got {threshold}"
             )
         self.device = resolve_device(device)
-        self.refiner = LMCRefiner.from_pretrained(checkpoint, prefilter=prefilter).eval().to(self.device)
+        self.refiner = LMCRefiner.from_pretrained(checkpoint, prefilter=prefilter, turn_search=turn_search)
+        self.refiner = self.refiner.eval().to(self.device)
         self.pseudo_focal = pseudo_focal
         self.threshold = self.refiner.threshold if threshold is None else threshold
         self.warned = False

@@ -18,6 +18,7 @@ batch_size: 8             # pairs per batched refiner call (the same verdicts as
 device: auto              # auto: CUDA when available, else cpu | cpu | cuda | cuda:<i>
 backend: torch            # torch | onnxruntime (the network exported once, run in onnxruntime on the CPU)
 prefilter: auto           # auto: mutual for weights that read the mutual flag | none | mutual
+turn_search: false        # true: the second image also scored turned back by 90/180/270 deg (EXIF not applied; 4x the work)
 
 hydra:
   run:
