@@ -91,10 +91,10 @@ def search_turns(
 
     All four turns run as one batch of :math:`4B` items, sharing their graph: a turn of image 1
     about the origin is an isometry of the 4-D correspondences, so it changes neither the kNN
-    graph nor the Laplacian's eigenpairs (:func:`shared_eigenpairs`). Returns the logits :math:`(B, N)` of
-    each item's kept turn and ``turn1`` :math:`(B,)`: the angle (degrees, 0/90/180/270, in
-    ``R(θ)``'s sense: with y down, 90 is clockwise on screen) by which image 1 looks turned
-    against image 0; its scores are those of ``R(-turn1) x1``.
+    graph (up to ties among neighbours) nor the Laplacian's eigenpairs (:func:`shared_eigenpairs`).
+    Returns the logits :math:`(B, N)` of each item's kept turn and ``turn1`` :math:`(B,)`: the
+    angle (degrees, 0/90/180/270, in ``R(θ)``'s sense: with y down, 90 is clockwise on screen) by
+    which image 1 looks turned against image 0; its scores are those of ``R(-turn1) x1``.
     """
     b, n = xs.shape[:2]
     t = len(TURNS_DEG)
