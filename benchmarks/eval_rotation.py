@@ -33,6 +33,9 @@ from lmc_kornia.twoview.epipolar import pose_error_deg
 from lmc_kornia.twoview.estimators import OpenCVEstimator
 from lmc_kornia.twoview.metrics import pose_auc
 
+#: the RANSAC-alone rows: on the mutual subset and on all putatives
+ALONE = ("ransac alone (mutual)", "ransac alone (all)")
+
 
 def pose_error(res: dict, r: np.ndarray, t: np.ndarray) -> float:
     """:func:`~lmc_kornia.twoview.epipolar.pose_error_deg` of an estimate; inf where it failed."""
@@ -77,9 +80,8 @@ def main() -> None:
                 x1 = xs[:, 2:] @ z[:2, :2].T
                 xr = np.c_[xs[:, :2], x1]
                 r, t = z @ item["R"].astype(np.float64), z @ item["t"].astype(np.float64)
-                kept = {} if args.weights_only else {"ransac alone (mutual)": mutual}
-                if not args.weights_only:
-                    kept["ransac alone (all)"] = np.ones(len(xs), bool)
+                alone = (mutual, np.ones(len(xs), bool))
+                kept = {} if args.weights_only else dict(zip(ALONE, alone, strict=True))
                 for name, ref in refiners.items():
                     with torch.no_grad():
                         logits = ref.score_normalized(torch.tensor(xr, dtype=torch.float32)[None], **cues)[0]
@@ -93,8 +95,7 @@ def main() -> None:
         for (angle, name), per_seed in errors.items():
             auc = np.mean([pose_auc(e) for e in per_seed], axis=0)
             table.setdefault(label, {})[f"{name} @ {angle:g}"] = [round(100 * float(a), 1) for a in auc]
-        alone = [] if args.weights_only else ["ransac alone (mutual)", "ransac alone (all)"]
-        names = list(refiners) + alone
+        names = list(refiners) + ([] if args.weights_only else list(ALONE))
         print(
             f"\n### {label} ({len(errors[(args.angles[0], names[0])][0])} pairs), AUC@10 by turn of image 1"
         )

@@ -30,6 +30,12 @@ def _std(x: Tensor, key: str) -> Tensor:
     return ((x - mean) / std).clamp(-5.0, 5.0)
 
 
+def wrap_angle(rad: Tensor) -> Tensor:
+    """Angles in radians wrapped to ``(-pi, pi]`` (any shape)."""
+    rad = torch.remainder(rad + math.pi, 2 * math.pi) - math.pi
+    return torch.where(rad <= -math.pi, rad + 2 * math.pi, rad)
+
+
 def sift_correspondence_features(
     resp0: Tensor,
     resp1: Tensor,
@@ -79,9 +85,7 @@ def sift_correspondence_features(
         ],
         1,
     )
-    dang = torch.deg2rad(angle0_deg.double() - angle1_deg.double())
-    dang = torch.remainder(dang + math.pi, 2 * math.pi) - math.pi
-    dang = torch.where(dang <= -math.pi, dang + 2 * math.pi, dang)
+    dang = wrap_angle(torch.deg2rad(angle0_deg.double() - angle1_deg.double()))
     log_ratio = torch.log(size1.float() + 1e-3) - torch.log(size0.float() + 1e-3)
     geom = torch.stack([dang.float(), _std(log_ratio, "log_size_ratio")], 1)
     return torch.cat([scalars, diff], 1), geom

@@ -21,6 +21,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from lmc_kornia.model.features import wrap_angle
+
 #: the candidate turns of image 1, degrees
 TURNS_DEG = (0, 90, 180, 270)
 #: the confidence of a turn: the mean of this many largest logits (fewer where a pair has fewer)
@@ -52,9 +54,7 @@ def turn_geom_feats(geom_feats: Tensor, deg: int) -> Tensor:
     scale ratio) for image 1 turned by ``R(deg)``: its keypoints' orientations (OpenCV's
     ``KeyPoint.angle``) grow by ``deg``, so the difference ``angle0 - angle1`` falls by ``deg``,
     wrapped to ``(-pi, pi]``."""
-    dang = geom_feats[..., 0] - math.radians(deg)
-    dang = torch.remainder(dang + math.pi, 2 * math.pi) - math.pi
-    dang = torch.where(dang <= -math.pi, dang + 2 * math.pi, dang)
+    dang = wrap_angle(geom_feats[..., 0] - math.radians(deg))
     return torch.stack([dang, geom_feats[..., 1]], -1)
 
 
