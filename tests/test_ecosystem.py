@@ -201,7 +201,7 @@ def test_torch_hub_entry_points_load_the_shipped_weights():
 def test_the_core_install_imports_without_the_extras(tmp_path):
     venv = tmp_path / "core"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q"]
+    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-compile"]  # no .pyc: faster
     subprocess.run([*pip, "torch==2.13.0"], check=True, timeout=900)
     subprocess.run([*pip, "-e", str(ROOT)], check=True, timeout=900)
     probe = (

@@ -78,31 +78,21 @@ def test_onnxruntime_backend_keeps_the_side_information_checks(pair):
 
 
 def test_onnxruntime_backend_follows_weight_changes_and_reuses_its_cache(pair, exported, monkeypatch):
+    # one export in all (weight B); every other weight here is already in the cache, so each way
+    # of changing the weights is checked by its logits (A and B differ in sign) at no export
     eager, onnx = pair
     cache = exported[2]
     before = set(cache.glob("lmcnet-*.onnx"))
     k0, k1, cues = _inputs(b=1)
+    original = copy.deepcopy(eager)  # weight A, exported by the fixture
+    logits_a = original.score(k0, k1, K0=K, K1=K, **cues)
     with torch.no_grad():
-        for p in eager.net.parameters():
-            p.add_(0.05 * torch.randn_like(p))
+        eager.net.predictor.weight.mul_(-1.0)  # weight B
     onnx.load_state_dict(eager.state_dict())  # in place: the exported graph is stale now
-    torch.testing.assert_close(
-        onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
-    )
+    logits_b = eager.score(k0, k1, K0=K, K1=K, **cues)
+    assert (logits_b - logits_a).abs().max() > 1e-2  # the change shows in the logits
+    torch.testing.assert_close(onnx.score(k0, k1, K0=K, K1=K, **cues), logits_b, atol=2e-4, rtol=1e-4)
     assert len(set(cache.glob("lmcnet-*.onnx")) - before) == 1  # one file per weight
-    # a replaced submodule and a replaced parameter object (no in-place update) are followed too
-    with torch.no_grad():
-        eager.net.predictor.weight.mul_(-1.0)
-    onnx.net.predictor = copy.deepcopy(eager.net.predictor)
-    torch.testing.assert_close(
-        onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
-    )
-    with torch.no_grad():
-        eager.net.predictor.bias.add_(1.0)
-    onnx.net.predictor.bias = torch.nn.Parameter(eager.net.predictor.bias.detach().clone())
-    torch.testing.assert_close(
-        onnx.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
-    )
 
     import lmc_kornia.model.onnx_backend as backend
 
@@ -110,10 +100,13 @@ def test_onnxruntime_backend_follows_weight_changes_and_reuses_its_cache(pair, e
         raise AssertionError("exported again although the cache has this weight")
 
     monkeypatch.setattr(backend, "_export_bytes", no_export)
+    # a replaced submodule (back to A) and a replaced parameter object (B again) are followed too
+    onnx.net.predictor = copy.deepcopy(original.net.predictor)
+    torch.testing.assert_close(onnx.score(k0, k1, K0=K, K1=K, **cues), logits_a, atol=2e-4, rtol=1e-4)
+    onnx.net.predictor.weight = torch.nn.Parameter(eager.net.predictor.weight.detach().clone())
+    torch.testing.assert_close(onnx.score(k0, k1, K0=K, K1=K, **cues), logits_b, atol=2e-4, rtol=1e-4)
     again = copy.deepcopy(eager).set_backend("onnxruntime", cache_dir=cache)
-    torch.testing.assert_close(
-        again.score(k0, k1, K0=K, K1=K, **cues), eager.score(k0, k1, K0=K, K1=K, **cues), atol=2e-4, rtol=1e-4
-    )
+    torch.testing.assert_close(again.score(k0, k1, K0=K, K1=K, **cues), logits_b, atol=2e-4, rtol=1e-4)
 
 
 def test_onnxruntime_backend_leaves_training_and_gradients_to_torch(pair):

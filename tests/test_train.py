@@ -32,9 +32,11 @@ WEIGHT_EXPERIMENTS = {
     "pose_v3",
     "pose_v3_fast",
     "pose_v3_lg",
+    "pose_v3_li",
     "pose_v3_pf",
     "pose_v3_prune",
     "pose_v3_rot",
+    "pose_v3_wb",
 }
 
 

@@ -1,0 +1,27 @@
+# @package _global_
+# pose-v3 trained on with wider-baseline pairs (#25, item 2): pairs of the training scenes whose
+# relative rotation is 30-90 degrees (v3_train.h5 keeps 0-60), as internet photos of a landmark
+# taken from far-apart places, at least 3 % and 15 inliers. Caches as pose_v3 plus
+# (data/README.md, "Wider-baseline pairs"), under $LMC_PREPARED:
+#   v3_train_wb.h5  the training scenes of v3_train.h5 and v3_internet.h5, rotation 30-90 degrees
+#   python -m lmc_kornia.train +experiment=pose_v3_wb
+defaults:
+  - pose_v3
+task_name: pose_v3_wb
+data:
+  train:
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_train.h5
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_internet.h5
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_internet.h5
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_internet.h5
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_train_wb.h5
+    - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_train_wb.h5
+optim:
+  optimizer:
+    lr: 1.0e-4
+  decay_start: 1000
+  decay_every: 500
+  decay_factor: 0.5
+trainer:
+  max_steps: 2000
+init_from: pose-v3
