@@ -6,6 +6,8 @@
 # (data/README.md, "Lower-inlier pairs"), under $LMC_PREPARED:
 #   v3_train_li.h5  the training scenes of v3_train.h5 and v3_internet.h5, 6000 keypoints, >= 2 % inliers
 #   python -m lmc_kornia.train +experiment=pose_v3_li
+# Run once (2026-12-24, 2000 steps): 0.1 points above pose-v3 on validation, not shipped
+# (docs/training.md).
 defaults:
   - pose_v3
 task_name: pose_v3_li

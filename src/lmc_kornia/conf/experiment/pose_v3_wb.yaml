@@ -5,6 +5,8 @@
 # (data/README.md, "Wider-baseline pairs"), under $LMC_PREPARED:
 #   v3_train_wb.h5  the training scenes of v3_train.h5 and v3_internet.h5, rotation 30-90 degrees
 #   python -m lmc_kornia.train +experiment=pose_v3_wb
+# Run once (2026-12-24, 2000 steps): 0.1 points above pose-v3 on validation, not shipped
+# (docs/training.md).
 defaults:
   - pose_v3
 task_name: pose_v3_wb
