@@ -5,10 +5,10 @@
 # (data/README.md, "Wider-baseline pairs"), under $LMC_PREPARED:
 #   v3_train_wb.h5  the training scenes of v3_train.h5 and v3_internet.h5, rotation 30-90 degrees
 #   python -m lmc_kornia.train +experiment=pose_v3_wb
-# Run once (2026-12-24, 2000 steps): 0.1 points above pose-v3 on validation, not shipped
-# (docs/training.md).
+# pose_v3_li's recipe with this cache in place of the lower-inlier one. Run once (2026-12-24,
+# 2000 steps): 0.1 points above pose-v3 on validation, not shipped (docs/training.md).
 defaults:
-  - pose_v3
+  - pose_v3_li
 task_name: pose_v3_wb
 data:
   train:
@@ -18,12 +18,3 @@ data:
     - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_internet.h5
     - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_train_wb.h5
     - ${oc.env:LMC_PREPARED,outputs/prepared}/v3_train_wb.h5
-optim:
-  optimizer:
-    lr: 1.0e-4
-  decay_start: 1000
-  decay_every: 500
-  decay_factor: 0.5
-trainer:
-  max_steps: 2000
-init_from: pose-v3
