@@ -30,6 +30,7 @@ WEIGHT_EXPERIMENTS = {
     "pose_v2",
     "pose_sift_v2",
     "pose_v3",
+    "pose_v3_aug",
     "pose_v3_fast",
     "pose_v3_lg",
     "pose_v3_li",

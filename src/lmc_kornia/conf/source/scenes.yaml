@@ -11,6 +11,7 @@ selection:
   min_inlier_ratio: 0.05  # ... this share of inliers among the putatives ...
   min_tri_angle_deg: 1.0  # ... and this median triangulation angle of its inliers
   seed: 0
+augment: null             # change each image before detection, e.g. {prob: 0.5} (fields and ranges: data/README.md)
 source:
   _target_: lmc_kornia.data.datasets.scenes.ScenesSource
   root: ${root}
@@ -18,4 +19,5 @@ source:
   exclude_scenes: ${exclude_scenes}
   selection: ${selection}
   label_threshold_px: ${label_threshold_px}
+  augment: ${augment}
   chunk: 16                 # candidate pairs per job (a job shares its images' keypoints)

@@ -5,6 +5,8 @@ A scene is a folder with ``images/`` and ``cameras.json`` = ``{image: {"K": 3x3,
 neighbour; ``features=disk_lightglue``: DISK + LightGlue, its ``match_scores`` stored), labelled by
 the ground-truth epipolar geometry (+1 below ``label_threshold_px``) and kept by
 :class:`PairSelection` (rotation range, inlier count and share, parallax; data/README.md).
+``augment``: each image zoomed, toned and JPEG-compressed before detection, ``K`` adjusted
+(:mod:`lmc_kornia.data.datasets.looks`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from lmc_kornia.data.datasets.looks import ImageLooks
 from lmc_kornia.twoview.features import detect
 from lmc_kornia.twoview.geometry import epipolar_labels, pixels_to_camera
 from lmc_kornia.twoview.io import read_gray
@@ -207,39 +210,51 @@ _FEATURES_MAX = 160
 
 
 def _features(
-    path: Path, dist: np.ndarray | None, K: np.ndarray, conf: dict[str, Any]
-) -> tuple[dict[str, torch.Tensor], np.ndarray]:
-    """Keypoints of one image and its size ``(H, W)``, kept in a small per-process cache (an
-    image is in many pairs). With distortion coefficients the keypoints are undistorted onto
-    the pinhole ``K``."""
+    path: Path, dist: np.ndarray | None, K: np.ndarray, conf: dict[str, Any], look: tuple | None = None
+) -> tuple[dict[str, torch.Tensor], np.ndarray, np.ndarray, str]:
+    """Keypoints of one image, its size ``(H, W)``, its intrinsics and how it was changed, kept in a
+    small per-process cache (an image is in many pairs). With distortion coefficients the
+    keypoints are undistorted onto the pinhole ``K``. ``look``: ``(ImageLooks, key)``, the image
+    is changed before detection and ``K`` with it (:mod:`lmc_kornia.data.datasets.looks`)."""
     names = ("detector", "num_features", "contrast_threshold", "weights", "resize_max")
-    key = (str(path), *(conf.get(k) for k in names))
+    key = (str(path), *(conf.get(k) for k in names), look)
     if key in _FEATURES:
         _FEATURES.move_to_end(key)
         return _FEATURES[key]
     kw = {k: conf[k] for k in names if k in conf}
     img = read_gray(path)
+    how = ""
+    if look is not None:
+        img, K, how = look[0].apply(img, K, look[1])
     attr = detect(img, **kw)
     if dist is not None and len(dist) and len(attr["xy"]):
         import cv2
 
         xy = cv2.undistortPoints(attr["xy"].numpy().reshape(-1, 1, 2).astype(np.float64), K, dist, P=K)
         attr["xy"] = torch.from_numpy(xy.reshape(-1, 2)).float()
-    _FEATURES[key] = (attr, np.array(img.shape[:2]))
+    _FEATURES[key] = (attr, np.array(img.shape[:2]), K, how)
     if len(_FEATURES) > _FEATURES_MAX:
         _FEATURES.popitem(last=False)
     return _FEATURES[key]
 
 
 def match_pair(
-    scene: Scene, a: str, b: str, conf: dict[str, Any], sel: PairSelection, label_threshold_px: float
-) -> tuple[dict[str, np.ndarray] | None, str | None]:
-    """The cache record of one candidate pair, or None and why it is not kept."""
-    f0, hw0 = _features(scene.image_dir / a, scene.dist.get(a), scene.K[a], conf)
-    f1, hw1 = _features(scene.image_dir / b, scene.dist.get(b), scene.K[b], conf)
+    scene: Scene,
+    a: str,
+    b: str,
+    conf: dict[str, Any],
+    sel: PairSelection,
+    label_threshold_px: float,
+    looks: ImageLooks | None = None,
+) -> tuple[dict[str, Any] | None, str | None]:
+    """The cache record of one candidate pair, or None and why it is not kept. ``looks``: each
+    image changed before detection (its ``look0``/``look1`` say how, ``K0``/``K1`` are the new
+    intrinsics)."""
+    lk = {n: None if looks is None else (looks, f"{scene.name}/{n}") for n in (a, b)}
+    f0, hw0, K0, how0 = _features(scene.image_dir / a, scene.dist.get(a), scene.K[a], conf, lk[a])
+    f1, hw1, K1, how1 = _features(scene.image_dir / b, scene.dist.get(b), scene.K[b], conf, lk[b])
     put = putatives(f0, f1, match_features(f0, f1, hw0, hw1, conf))
     R, t = relative_pose(scene.T_cw[a], scene.T_cw[b])
-    K0, K1 = scene.K[a], scene.K[b]
     px = put["pixels"].astype(np.float64)
     if len(px) == 0:
         return None, "no putative matches"
@@ -247,7 +262,15 @@ def match_pair(
     why = sel.verdict(labels, triangulation_angles_deg(px, K0, K1, R))
     if why is not None:
         return None, why
-    return {**put, "hw0": hw0, "hw1": hw1, "labels": labels, "K0": K0, "K1": K1, "R": R, "t": t}, None
+    out = {**put, "hw0": hw0, "hw1": hw1, "labels": labels, "K0": K0, "K1": K1, "R": R, "t": t}
+    if looks is not None:
+        out.update(look0=how0 or "none", look1=how1 or "none")
+    return out, None
+
+
+def _tuples(fields: dict[str, Any]) -> dict[str, Any]:
+    """Config lists as tuples (dataclass fields of ranges)."""
+    return {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in dict(fields).items()}
 
 
 class ScenesSource:
@@ -260,6 +283,8 @@ class ScenesSource:
         selection: :class:`PairSelection` fields.
         label_threshold_px: epipolar label threshold.
         chunk: candidate pairs per job (jobs of one scene share its images' keypoints).
+        augment: :class:`~lmc_kornia.data.datasets.looks.ImageLooks` fields: change each image
+            (zoom/crop with ``K``, tones, JPEG) before detection; None: the images as stored.
     """
 
     name = "scenes"
@@ -273,23 +298,28 @@ class ScenesSource:
         selection: dict[str, Any] | None = None,
         label_threshold_px: float = 5.0,
         chunk: int = 16,
+        augment: dict[str, Any] | None = None,
     ) -> None:
         if root is None:
             raise ValueError("source=scenes needs root=<a scene folder or a folder of scene folders>")
         self.root = Path(root)
         self.scenes = list(scenes) if scenes else None
         self.exclude = set(exclude_scenes or ())
-        sel = {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in (selection or {}).items()}
-        self.selection = PairSelection(**sel)
+        self.selection = PairSelection(**_tuples(selection or {}))
         self.label_threshold_px = float(label_threshold_px)
         self.chunk = int(chunk)
+        if augment is not None and not hasattr(augment, "keys"):
+            raise ValueError(
+                f"augment must be a mapping of ImageLooks fields (e.g. {{prob: 0.5}}), got {augment!r}"
+            )
+        self.looks = None if augment is None else ImageLooks(**_tuples(augment))
 
     def settings(self) -> dict[str, Any]:
         """What decides the cache's content (stored in it; a resume with other settings is refused)."""
-        return {
-            "selection": asdict(self.selection),
-            "label_threshold_px": self.label_threshold_px,
-        }
+        out = {"selection": asdict(self.selection), "label_threshold_px": self.label_threshold_px}
+        if self.looks is not None:  # absent without it, so caches written before it still resume
+            out["augment"] = asdict(self.looks)
+        return out
 
     def load_scenes(self) -> list[Scene]:
         scenes = [read_scene(p) for p in find_scenes(self.root)]
@@ -316,7 +346,7 @@ class ScenesSource:
         out = []
         for name, (a, b) in zip(job["names"], job["pairs"], strict=True):
             scene = job["scene"]
-            data, why = match_pair(scene, a, b, conf, self.selection, self.label_threshold_px)
+            data, why = match_pair(scene, a, b, conf, self.selection, self.label_threshold_px, self.looks)
             if data is not None:
                 data.update(
                     scene=scene.name, image0=str(scene.image_dir / a), image1=str(scene.image_dir / b)

@@ -118,7 +118,7 @@ class PreparedPairs(LazyFile, Dataset):
         for key in ("ratio", "mutual", "match_scores"):  # per-match side information, when cached
             if key in g:
                 item[key] = np.asarray(g[key], dtype=np.float32)
-        for key in ("image0", "image1", "scene"):
+        for key in ("image0", "image1", "scene", "look0", "look1"):  # look: how prepare changed the image
             if key in g.attrs:
                 item[key] = str(g.attrs[key])
         keep = self._rows(i, item)
