@@ -37,6 +37,7 @@ WEIGHT_EXPERIMENTS = {
     "pose_v3_pf",
     "pose_v3_prune",
     "pose_v3_rot",
+    "pose_v3_tone",
     "pose_v3_wb",
 }
 

@@ -6,7 +6,8 @@
 # (data/README.md, "Internet-photo looks"), under $LMC_PREPARED:
 #   v3_train_aug.h5  the training scenes of v3_train.h5 and v3_internet.h5, images changed, >= 3 % inliers
 #   python -m lmc_kornia.train +experiment=pose_v3_aug
-# pose_v3_li's recipe with this cache in place of the lower-inlier one.
+# pose_v3_li's recipe with this cache in place of the lower-inlier one. Run once (2026-12-24, 2000
+# steps): 0.8 points below pose-v3 on validation, not shipped (docs/training.md).
 defaults:
   - pose_v3_li
 task_name: pose_v3_aug
