@@ -1,18 +1,10 @@
 """Prepare-time image changes that make posed captures look like internet photos (#25, item 2).
 
-Internet photos of one landmark differ in framing and focal length (zoom, crop), exposure and
-compression; video-like captures barely do. A correspondence cache cannot be changed this way
-after detection (the keypoints of a zoomed or re-compressed image are other keypoints), so the
-image is changed before detection and its intrinsics with it. A crop at ``(x0, y0)`` of
-``w x h`` pixels resized to ``w' x h'`` maps a pixel ``x`` (pixel centres at integers, as
-OpenCV's resize) to ``x' = (x - x0 + 1/2) w'/w - 1/2``, i.e. ``K' = A K`` with
-
-    A = [[sx, 0, (1/2 - x0) sx - 1/2], [0, sy, (1/2 - y0) sy - 1/2], [0, 0, 1]],  sx = w'/w.
-
-Labels are then computed from the new keypoints and ``K'`` as for any image, so they stay exact.
-Each image gets one change drawn from a generator seeded by its scene and name, so a resumed or
-sharded cache is the same. Written here: kornia's augmentations act on batched training tensors
-with random state, and this is a seeded change of one image with the camera matrix it implies.
+Zoom/crop, tones and JPEG change the keypoints, so they act on the image before detection, and
+``K`` with it: a crop at ``(x0, y0)`` of ``w x h`` resized to ``w' x h'`` (pixel centres at
+integers, as OpenCV) is ``K' = A K``, ``A = [[sx, 0, (1/2 - x0) sx - 1/2], [0, sy, ...], [0, 0, 1]]``,
+``sx = w'/w``; labels computed under ``K'`` stay exact. Written here: kornia's augmentations draw
+random batches of tensors; this is one change per image, seeded by its name (resumable caches).
 """
 
 from __future__ import annotations
@@ -38,12 +30,9 @@ def _range(name: str, value: Any, lo: float, hi: float | None = None) -> tuple[f
 
 @dataclass(frozen=True)
 class ImageLooks:
-    """Each image is changed with probability ``prob``: zoomed by a log-uniform factor of
-    ``zoom`` (> 1: a random crop of ``1/zoom`` of each side enlarged back to the full size; < 1:
-    the whole image shrunk), then a tone change ``v' = contrast (255 (v/255)^gamma - 128) + 128
-    + brightness``, then JPEG compression at a quality drawn from ``jpeg_quality``
-    (``[100, 100]``: none). Colour changes reach a grayscale detector only through these tones.
-    """
+    """With probability ``prob``: a log-uniform ``zoom`` (:func:`zoom_image`), :func:`tone`, then
+    JPEG at a quality in ``jpeg_quality`` (``[100, 100]``: none); a grayscale detector sees colour
+    changes only as tones."""
 
     prob: float = 0.5
     zoom: tuple[float, float] = (0.6, 2.0)
@@ -83,8 +72,7 @@ class ImageLooks:
         }
 
     def apply(self, img: np.ndarray, K: np.ndarray, key: str) -> tuple[np.ndarray, np.ndarray, str]:
-        """``(image', K', what was done as JSON or "")`` for a grayscale ``uint8`` image ``(H, W)``
-        and its intrinsics ``(3, 3)``; ``K' = A K`` (module docstring)."""
+        """``(image', K' = A K, what was done as JSON or "")`` of a grayscale ``uint8`` ``(H, W)``."""
         if img.ndim != 2 or img.dtype != np.uint8:
             raise ValueError(f"augment expects a grayscale uint8 (H, W) image, got {img.dtype} {img.shape}")
         p = self.draw(key)

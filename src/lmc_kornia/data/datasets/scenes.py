@@ -212,10 +212,8 @@ _FEATURES_MAX = 160
 def _features(
     path: Path, dist: np.ndarray | None, K: np.ndarray, conf: dict[str, Any], look: tuple | None = None
 ) -> tuple[dict[str, torch.Tensor], np.ndarray, np.ndarray, str]:
-    """Keypoints of one image, its size ``(H, W)``, its intrinsics and how it was changed, kept in a
-    small per-process cache (an image is in many pairs). With distortion coefficients the
-    keypoints are undistorted onto the pinhole ``K``. ``look``: ``(ImageLooks, key)``, the image
-    is changed before detection and ``K`` with it (:mod:`lmc_kornia.data.datasets.looks`)."""
+    """Keypoints, size ``(H, W)``, ``K`` and change of one image, cached per process; undistorted
+    onto ``K`` with distortion coefficients; ``look``: ``(ImageLooks, key)`` changes it first."""
     names = ("detector", "num_features", "contrast_threshold", "weights", "resize_max")
     key = (str(path), *(conf.get(k) for k in names), look)
     if key in _FEATURES:
@@ -247,9 +245,8 @@ def match_pair(
     label_threshold_px: float,
     looks: ImageLooks | None = None,
 ) -> tuple[dict[str, Any] | None, str | None]:
-    """The cache record of one candidate pair, or None and why it is not kept. ``looks``: each
-    image changed before detection (its ``look0``/``look1`` say how, ``K0``/``K1`` are the new
-    intrinsics)."""
+    """The cache record of one candidate pair, or None and why it is not kept; ``looks``: images
+    changed first (``look0``/``look1`` say how, ``K0``/``K1`` are theirs)."""
     lk = {n: None if looks is None else (looks, f"{scene.name}/{n}") for n in (a, b)}
     f0, hw0, K0, how0 = _features(scene.image_dir / a, scene.dist.get(a), scene.K[a], conf, lk[a])
     f1, hw1, K1, how1 = _features(scene.image_dir / b, scene.dist.get(b), scene.K[b], conf, lk[b])
