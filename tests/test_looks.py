@@ -75,6 +75,11 @@ def test_each_image_gets_one_seeded_change_and_prob_zero_leaves_it():
     assert abs(share - 0.3) < 0.04
 
 
+def test_a_small_image_is_never_cropped_past_its_border():
+    out, A, (x0, y0, w, h) = zoom_image(np.zeros((20, 30), np.uint8), 3.0, (1.0, 1.0))
+    assert out.shape == (20, 30) and (x0, y0, w, h) == (0, 0, 30, 20) and np.allclose(A, np.eye(3))
+
+
 def test_tones_are_the_identity_at_rest_and_monotone():
     v = np.arange(256, dtype=np.uint8)[None]
     np.testing.assert_array_equal(tone(v, 1.0, 1.0, 0.0), v)

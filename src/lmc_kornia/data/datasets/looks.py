@@ -97,7 +97,7 @@ def zoom_image(
     whole image by ``zoom``. ``A`` maps the pixels of ``img`` to those of ``image'``."""
     H, W = img.shape[:2]
     if zoom > 1:
-        w, h = max(round(W / zoom), _MIN_SIDE), max(round(H / zoom), _MIN_SIDE)
+        w, h = min(max(round(W / zoom), _MIN_SIDE), W), min(max(round(H / zoom), _MIN_SIDE), H)
         x0, y0 = int(at[0] * (W - w)), int(at[1] * (H - h))
         size, interp = (W, H), cv2.INTER_LINEAR
     else:
