@@ -20,11 +20,10 @@ import numpy as np
 _MIN_SIDE = 32
 
 
-def _range(name: str, value: Any, lo: float, hi: float | None = None) -> tuple[float, float]:
+def _range(name: str, value: Any, lo: float, hi: float) -> tuple[float, float]:
     pair = tuple(float(v) for v in value)
-    if len(pair) != 2 or not lo <= pair[0] <= pair[1] or (hi is not None and pair[1] > hi):
-        bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
-        raise ValueError(f"augment.{name} must be [lo, hi] with lo <= hi, within {bound}; got {list(value)}")
+    if len(pair) != 2 or not lo <= pair[0] <= pair[1] <= hi:
+        raise ValueError(f"augment.{name} must be [lo, hi], lo <= hi, within [{lo}, {hi}]; got {list(value)}")
     return pair  # type: ignore[return-value]
 
 
