@@ -36,6 +36,7 @@ FIXED_PAIRS = {
     "pose-v2": "nerf_fox_a:0",
     "pose-sift-v2": "nerf_fox_a:0",
     "pose-v3": "nerf_fox_a:0",
+    "pose-sift-v3": "nerf_fox_a:0",
 }
 
 

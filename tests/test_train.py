@@ -29,6 +29,7 @@ WEIGHT_EXPERIMENTS = {
     "dynamic_v1",
     "pose_v2",
     "pose_sift_v2",
+    "pose_sift_v3",
     "pose_v3",
     "pose_v3_aug",
     "pose_v3_fast",

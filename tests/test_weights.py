@@ -22,6 +22,7 @@ EXPECTED = {
     "pose-v2": ("intrinsics", 0, "pose_v2"),
     "pose-sift-v2": ("intrinsics", 134, "pose_sift_v2"),
     "pose-v3": ("intrinsics", 0, "pose_v3"),
+    "pose-sift-v3": ("intrinsics", 134, "pose_sift_v3"),
 }
 
 
