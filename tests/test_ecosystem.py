@@ -75,6 +75,42 @@ def test_lmc_matcher_keeps_what_matching_then_the_refiner_keeps(data_dir):
         matcher(desc0, desc1, lafs0[:, :10], lafs1)
 
 
+@pytest.mark.realdata
+def test_lmc_matcher_with_pose_sift_v3_reads_features_and_cues_as_by_hand(data_dir):
+    import kornia.feature as KF
+
+    from lmc_kornia.model.features import features_for_matches, kornia_sift_attributes
+    from lmc_kornia.model.side import descriptor_cues
+
+    e, im0, im1 = _fox_pair(data_dir)
+    sift = KF.SIFTFeature(num_features=600, upright=False)
+    with torch.inference_mode():
+        (lafs0, resp0, desc0), (lafs1, resp1, desc1) = (
+            sift(torch.from_numpy(im)[None, None].float() / 255) for im in (im0, im1)
+        )
+    K0, K1 = (torch.from_numpy(k) for k in (e.K0, e.K1))
+    refiner = LMCRefiner.from_pretrained("pose-sift-v3")  # LMCNet-F features and ratio / mutual
+    assert refiner.net.conf["image_feats_dim"] == 134 and refiner.net.conf["side_info"] == ["ratio", "mutual"]
+    matcher = LMCMatcher(refiner)
+    with torch.inference_mode():
+        scores, idxs = matcher(
+            desc0[0], desc1[0], lafs0, lafs1, K1=K0, K2=K1, responses1=resp0[0], responses2=resp1[0]
+        )
+        # by hand: nearest neighbours, their cues, the SIFT features of the matched keypoints
+        _, all_idxs = KF.DescriptorMatcher("nn")(desc0[0], desc1[0])
+        ratio, mutual = descriptor_cues(desc0[0], desc1[0], all_idxs)
+        a0, a1 = kornia_sift_attributes(lafs0, resp0, desc0), kornia_sift_attributes(lafs1, resp1, desc1)
+        img_f, geo_f = features_for_matches(a0, a1, all_idxs[:, 0], all_idxs[:, 1])
+        kp0, kp1 = KF.get_laf_center(lafs0)[0, all_idxs[:, 0]], KF.get_laf_center(lafs1)[0, all_idxs[:, 1]]
+        data = {"keypoints0": kp0, "keypoints1": kp1, "K0": K0, "K1": K1, "ratio": ratio, "mutual": mutual}
+        out = refiner({**data, "image_feats": img_f, "geom_feats": geo_f})
+    assert 0 < len(idxs) < int(mutual.sum())  # the mutual pre-filter, then the network prunes
+    assert torch.equal(idxs, all_idxs[out["inliers"]])
+    torch.testing.assert_close(scores[:, 0], out["inlier_probs"][out["inliers"]])
+    with pytest.raises(ValueError, match="image_feats"):  # the features are required, by name
+        refiner(data)
+
+
 def _write_hloc(tmp_path, data_dir):
     """hloc's features.h5, matches.h5 and pairs list for three images (names with a folder)."""
     from lmc_kornia.twoview.features import detect
