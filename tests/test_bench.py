@@ -75,3 +75,32 @@ def test_eval_rotation_scores_every_pruner_at_every_turn_and_ransac_does_not_tur
     assert set(table) == {f"{p} @ {a}" for p in pruners for a in (0, 90)}
     # RANSAC alone is turn-invariant: the same matches, the same pose error up to its draws
     assert table["ransac alone (all) @ 0"] == pytest.approx(table["ransac alone (all) @ 90"], abs=15)
+
+
+def test_paired_auc_difference_and_interval(tmp_path, capsys, monkeypatch):
+    spec = importlib.util.spec_from_file_location("paired_auc", ROOT / "benchmarks" / "paired_auc.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def write(name, errs):
+        rows = [{"name": f"p{i}", "pose_errs": e} for i, e in enumerate(errs)]
+        (tmp_path / name).write_text(json.dumps({"results": {"lmcnet": {"per_pair": rows}}}))
+        return str(tmp_path / name)
+
+    # A: half the pairs fail (None = no estimate), B: every pair at 2 degrees
+    a = write("a.json", [[2.0, 2.0], [None, None]] * 10)
+    b = write("b.json", [[2.0, 2.0]] * 20)
+    names, errs = mod.pose_errors(a, "lmcnet")
+    assert len(names) == 20 and errs.shape == (20, 2) and bool((errs[1::2] == float("inf")).all())
+    fa, fb = mod.auc10(errs), mod.auc10(mod.pose_errors(b, "lmcnet")[1])
+    assert 0.35 < fa < 0.45 and 0.75 < fb < 0.85  # the failed half of A's pairs count as lost
+    monkeypatch.setattr("sys.argv", ["paired_auc.py", a, b, "--resamples", "200"])
+    mod.main()
+    out = capsys.readouterr().out
+    assert f"A {100 * fa:.1f}, B {100 * fb:.1f}, B - A +{100 * (fb - fa):.1f}" in out
+    lo, hi = (float(v) for v in out.split("[")[1].rstrip("]\n").split(", "))
+    assert 0 < lo < 100 * (fb - fa) < hi  # resampling moves the share of A's failed pairs
+    monkeypatch.setattr("sys.argv", ["paired_auc.py", a, write("c.json", [[2.0, 2.0]] * 19)])
+    with pytest.raises(SystemExit, match="not the same pairs"):
+        mod.main()
