@@ -394,6 +394,15 @@ def test_hloc_filter_in_batches_gives_the_verdicts_of_one_pair_at_a_time(weight,
     assert not (tmp_path / "x.h5").exists()
 
 
+def test_hloc_filter_refuses_an_lmcnet_f_weight_by_name(tmp_path):
+    from lmc_kornia.hloc import filter_matches
+
+    paths = [tmp_path / n for n in ("f.h5", "m.h5", "pairs.txt", "out.h5")]
+    with pytest.raises(ValueError, match="no LMCNet-F weight.*pose-v3"):
+        filter_matches(*paths, LMCRefiner.from_pretrained("pose-sift-v3"))
+    assert not paths[3].exists()
+
+
 def test_hloc_pair_keys_and_pairs_lists_follow_hlocs_layout(tmp_path):
     # #27 item 10: hloc's own conventions (hloc/utils/io.py and parsers.py), as facts:
     # names_to_pair joins with "/" after "/" -> "-" in each name; names_to_pair_old joins with "_";

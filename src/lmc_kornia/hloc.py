@@ -106,8 +106,8 @@ def filter_matches(
 
     Args:
         features, matches, pairs: hloc's ``features.h5``, ``matches.h5`` and pairs list.
-        refiner: a coordinates-only weight (hloc's features carry no orientations or scales for
-            LMCNet-F features).
+        refiner: a weight without LMCNet-F features (``pose-v3``, ``pose-v2``: hloc's features
+            carry no SIFT orientations or scales).
         cameras: per-image ``(K, distortion)`` (:func:`read_cameras`); without them a
             ``K^{-1}`` weight gets a plausible K (focal ``pseudo_focal`` x the long side).
         batch_size: pairs scored in one batched call of the refiner (the same verdicts as one by
@@ -126,7 +126,8 @@ def filter_matches(
     """
     if refiner.net.conf.get("image_feats_dim"):
         raise ValueError(
-            "hloc_filter needs a coordinates-only weight (hloc's features have no SIFT orientations/scales)"
+            "hloc_filter takes no LMCNet-F weight (pose-sift-*: hloc's features have no SIFT "
+            "orientations/scales); use pose-v3 or pose-v2"
         )
     output = Path(output)
     for name, path in (("features", features), ("matches", matches), ("pairs", pairs)):
