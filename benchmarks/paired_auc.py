@@ -14,22 +14,21 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from lmc_kornia.twoview.metrics import pose_auc
+from lmc_kornia.evaluation.report import summarize
 
 
-def pose_errors(path: str | Path, pruner: str) -> tuple[list[str], np.ndarray]:
-    """Pair names and pose errors (pairs, draws) of a pruner; a failed estimate is +inf."""
-    rows = json.loads(Path(path).read_text())["results"][pruner]["per_pair"]
-    errs = [r.get("pose_errs") or [r.get("pose_err")] for r in rows]
-    return [r["name"] for r in rows], np.array([[np.inf if e is None else e for e in x] for x in errs])
+def per_pair(path: str | Path, pruner: str) -> list[dict[str, Any]]:
+    """A pruner's per-pair rows of a ``results.json``."""
+    return json.loads(Path(path).read_text())["results"][pruner]["per_pair"]
 
 
-def auc10(errs: np.ndarray) -> float:
-    """AUC@10 of errors (pairs, draws), averaged over the draws."""
-    return float(np.mean([pose_auc(errs[:, d], (10,))[0] for d in range(errs.shape[1])]))
+def auc10(rows: list[dict[str, Any]]) -> float:
+    """AUC@10 of per-pair rows, averaged over their draws: :func:`summarize`'s, as evaluate reports it."""
+    return float(summarize(rows).get("auc@10", 0.0))
 
 
 def main() -> None:
@@ -39,18 +38,21 @@ def main() -> None:
     ap.add_argument("--pruner", default="lmcnet")
     ap.add_argument("--resamples", type=int, default=1000)
     args = ap.parse_args()
-    (na, a), (nb, b) = pose_errors(args.a, args.pruner), pose_errors(args.b, args.pruner)
-    if na != nb or a.shape != b.shape:
+    a, b = per_pair(args.a, args.pruner), per_pair(args.b, args.pruner)
+    draws = [[len(r.get("pose_errs") or [0]) for r in rows] for rows in (a, b)]
+    n = max(draws[0], default=0)
+    if [r["name"] for r in a] != [r["name"] for r in b] or draws[0] != draws[1]:
         raise SystemExit(
-            f"not the same pairs and draws: {len(na)} x {a.shape[1]} vs {len(nb)} x {b.shape[1]}"
+            f"not the same pairs and draws: {len(a)} x {n} vs {len(b)} x {max(draws[1], default=0)}"
         )
     rng = np.random.default_rng(0)
-    diffs = [
-        auc10(b[i]) - auc10(a[i]) for i in (rng.integers(0, len(a), len(a)) for _ in range(args.resamples))
-    ]
+    diffs = []
+    for _ in range(args.resamples):
+        i = rng.integers(0, len(a), len(a))
+        diffs.append(auc10([b[j] for j in i]) - auc10([a[j] for j in i]))
     lo, hi = np.percentile(diffs, [5, 95])
     print(
-        f"{len(a)} pairs, {a.shape[1]} draws: AUC@10 A {100 * auc10(a):.1f}, B {100 * auc10(b):.1f}, "
+        f"{len(a)} pairs, {n} draws: AUC@10 A {100 * auc10(a):.1f}, B {100 * auc10(b):.1f}, "
         f"B - A {100 * (auc10(b) - auc10(a)):+.1f}, 90 % interval [{100 * lo:+.1f}, {100 * hi:+.1f}]"
     )
 

@@ -84,16 +84,16 @@ def test_paired_auc_difference_and_interval(tmp_path, capsys, monkeypatch):
     spec.loader.exec_module(mod)
 
     def write(name, errs):
-        rows = [{"name": f"p{i}", "pose_errs": e} for i, e in enumerate(errs)]
+        rows = [{"name": f"p{i}", "pose_err": e[0], "pose_errs": e} for i, e in enumerate(errs)]
         (tmp_path / name).write_text(json.dumps({"results": {"lmcnet": {"per_pair": rows}}}))
         return str(tmp_path / name)
 
     # A: half the pairs fail (None = no estimate), B: every pair at 2 degrees
     a = write("a.json", [[2.0, 2.0], [None, None]] * 10)
     b = write("b.json", [[2.0, 2.0]] * 20)
-    names, errs = mod.pose_errors(a, "lmcnet")
-    assert len(names) == 20 and errs.shape == (20, 2) and bool((errs[1::2] == float("inf")).all())
-    fa, fb = mod.auc10(errs), mod.auc10(mod.pose_errors(b, "lmcnet")[1])
+    rows = mod.per_pair(a, "lmcnet")
+    assert len(rows) == 20 and all(r["pose_errs"] == [None, None] for r in rows[1::2])
+    fa, fb = mod.auc10(rows), mod.auc10(mod.per_pair(b, "lmcnet"))
     assert 0.35 < fa < 0.45 and 0.75 < fb < 0.85  # the failed half of A's pairs count as lost
     monkeypatch.setattr("sys.argv", ["paired_auc.py", a, b, "--resamples", "200"])
     mod.main()
