@@ -37,6 +37,7 @@ selecting checkpoints and thresholds (one seed moves it by 1.5-3 points between 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ MIX = {
 KEYS = ("auc@5", "auc@10", "auc@20", "f1", "auc@10_std")
 
 
+@functools.cache
 def _reads_features(weight: str) -> bool:
     """Whether a weight is LMCNet-F (a cache then also gives its SIFT features: ``data.features``)."""
     from lmc_kornia import LMCRefiner
