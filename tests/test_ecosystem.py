@@ -44,18 +44,23 @@ def fox_refiner_input(data_dir, num_features):
     }
 
 
-@pytest.mark.realdata
-def test_lmc_matcher_keeps_what_matching_then_the_refiner_keeps(data_dir):
+def _fox_kornia_sift(data_dir):
+    """The first nerf_fox_a pair's images, K0, K1 and kornia SIFT 600 (LAFs, responses, descriptors)."""
     import kornia.feature as KF
 
     e, im0, im1 = _fox_pair(data_dir)
     sift = KF.SIFTFeature(num_features=600, upright=False)
     with torch.inference_mode():
-        (lafs0, _, desc0), (lafs1, _, desc1) = (
-            sift(torch.from_numpy(im)[None, None].float() / 255) for im in (im0, im1)
-        )
+        f0, f1 = (sift(torch.from_numpy(im)[None, None].float() / 255) for im in (im0, im1))
+    return im0, im1, *(torch.from_numpy(k) for k in (e.K0, e.K1)), f0, f1
+
+
+@pytest.mark.realdata
+def test_lmc_matcher_keeps_what_matching_then_the_refiner_keeps(data_dir):
+    import kornia.feature as KF
+
+    im0, im1, K0, K1, (lafs0, _, desc0), (lafs1, _, desc1) = _fox_kornia_sift(data_dir)
     desc0, desc1 = desc0[0], desc1[0]
-    K0, K1 = (torch.from_numpy(k) for k in (e.K0, e.K1))
     refiner = LMCRefiner.from_pretrained("pose-v1")
     matcher = LMCMatcher(refiner, match_mode="nn")
     with torch.inference_mode():
@@ -82,13 +87,7 @@ def test_lmc_matcher_with_pose_sift_v3_reads_features_and_cues_as_by_hand(data_d
     from lmc_kornia.model.features import features_for_matches, kornia_sift_attributes
     from lmc_kornia.model.side import descriptor_cues
 
-    e, im0, im1 = _fox_pair(data_dir)
-    sift = KF.SIFTFeature(num_features=600, upright=False)
-    with torch.inference_mode():
-        (lafs0, resp0, desc0), (lafs1, resp1, desc1) = (
-            sift(torch.from_numpy(im)[None, None].float() / 255) for im in (im0, im1)
-        )
-    K0, K1 = (torch.from_numpy(k) for k in (e.K0, e.K1))
+    _, _, K0, K1, (lafs0, resp0, desc0), (lafs1, resp1, desc1) = _fox_kornia_sift(data_dir)
     refiner = LMCRefiner.from_pretrained("pose-sift-v3")  # LMCNet-F features and ratio / mutual
     assert refiner.net.conf["image_feats_dim"] == 134 and refiner.net.conf["side_info"] == ["ratio", "mutual"]
     matcher = LMCMatcher(refiner)
