@@ -19,7 +19,8 @@ the pruner ``oracle`` (the ground-truth labels): what a regime's matches allow a
 RANSAC's draws and the labels' own errors. ``--val-lg`` / ``--val-internet-lg``: the same regime
 on the validation sets, from caches of ``prepare features=disk_lightglue`` (LightGlue's matches
 above 0.1 of those prepared at 0.01). ``--regimes raw ratio`` runs only those (with the mutual
-pre-filter a weight scores the raw input's mutual subset, so raw = mutual). An LMCNet-F weight
+pre-filter a weight scores the raw input's mutual subset, so raw = mutual); ``mutual_ratio``
+(named only, out of the spread) is hloc's SIFT default, the ratio survivors' mutual subset. An LMCNet-F weight
 reads the caches' SIFT features too (``data.features=true``).
 
 Usage::
@@ -45,11 +46,14 @@ from typing import Any
 from eval_weights import _run
 
 REGIMES = {"raw": "nn", "ratio": "snn", "mutual": "mnn"}
+#: regimes run only when named (``--regimes``), out of the spread: hloc's SIFT default
+EXTRA_REGIMES = {"mutual_ratio": "smnn"}
 #: data.mix of a prepared cache that gives one regime (InlierMix weights; ratio test at 0.8)
 MIX = {
     "raw": "{raw:1,ratio:0,mutual:0,mutual_ratio:0,clean:0}",
     "ratio": "{raw:0,ratio:1,mutual:0,mutual_ratio:0,clean:0,ratio_range:[0.8,0.8]}",
     "mutual": "{raw:0,ratio:0,mutual:1,mutual_ratio:0,clean:0}",
+    "mutual_ratio": "{raw:0,ratio:0,mutual:0,mutual_ratio:1,clean:0,ratio_range:[0.8,0.8]}",
     "lightglue": "{lightglue_range:[0.1,0.1]}",
 }
 KEYS = ("auc@5", "auc@10", "auc@20", "f1", "auc@10_std")
@@ -95,15 +99,17 @@ def main() -> None:
         "--regimes",
         nargs="+",
         default=None,
-        help="only these of raw/ratio/mutual (a weight with the mutual pre-filter gives raw = mutual)",
+        help="only these of raw/ratio/mutual, or mutual_ratio (hloc's NN-ratio + mutual check; a weight with "
+        "the mutual pre-filter gives raw = mutual)",
     )
     ap.add_argument(
         "--repeats", type=int, default=1, help="RANSAC runs per pair (seeds 0..n-1), AUC averaged: to select"
     )
     args = ap.parse_args()
-    if args.regimes and not set(args.regimes) <= set(REGIMES):
-        unknown = sorted(set(args.regimes) - set(REGIMES))
-        raise SystemExit(f"--regimes: unknown {unknown}; known: {list(REGIMES)}")
+    known = {**REGIMES, **EXTRA_REGIMES}
+    if args.regimes and not set(args.regimes) <= set(known):
+        unknown = sorted(set(args.regimes) - set(known))
+        raise SystemExit(f"--regimes: unknown {unknown}; known: {list(known)}")
     data, runs = Path(args.data), Path(args.runs)
     limit = [f"max_pairs={args.max_pairs}"] if args.max_pairs else []
     common = ["plots=false", "visualize=0", *limit, f"estimator.repeats={args.repeats}"]
@@ -128,7 +134,8 @@ def main() -> None:
     for name, inp in sets.items():
         cached = inp[0].startswith("data=")
         table[name] = {}
-        regimes = {k: v for k, v in REGIMES.items() if not args.regimes or k in args.regimes}
+        named = args.regimes or list(REGIMES)  # the extra regimes only when named
+        regimes = {k: v for k, v in known.items() if k in named}
         if (args.lightglue and not cached) or (cached and lg_caches.get(name)):
             regimes["lightglue"] = "lightglue"
         for regime, matcher in regimes.items():

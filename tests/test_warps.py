@@ -72,6 +72,9 @@ def test_match_attributes_ratio_and_mutual_by_brute_force():
     assert len(mnn["idx"]) == int(out["mutual"].sum())
     snn = match_attributes(a, b, "snn", ratio=0.9)
     assert (snn["ratio"] < 0.9).all() and len(snn["idx"]) == int((out["ratio"] < 0.9).sum())
+    both = match_attributes(a, b, "smnn", ratio=0.97)  # hloc's NN-ratio with its mutual check
+    expect = out["idx"][out["mutual"] & (out["ratio"] < 0.97)]
+    assert len(expect) and np.array_equal(both["idx"], expect) and both["mutual"].all()
     with pytest.raises(ValueError, match="unknown matcher 'knn'"):
         match_attributes(a, b, "knn")
 

@@ -1,7 +1,8 @@
 """Putative matches between two images' local features: kornia's descriptor matchers and LightGlue.
 
 The putatives are, as the reference, the plain nearest neighbour of every image-0 keypoint
-(``matcher="nn"``), or its mutual (``"mnn"``) or Lowe-ratio (``"snn"``, ``ratio``) subsets; each
+(``matcher="nn"``), or its mutual (``"mnn"``), Lowe-ratio (``"snn"``, ``ratio``) or both (``"smnn"``:
+hloc's ``NN-ratio`` with its mutual check) subsets; each
 putative carries its Lowe ratio (best / second-best descriptor distance) and whether it is a
 mutual nearest neighbour, which the ``ratio``, ``mutual`` and ``adalam`` pruners read.
 ``"lightglue"``: kornia's ``LightGlue`` (DISK variant, the authors' local weights through
@@ -23,7 +24,7 @@ from lmc_kornia.model.features import features_for_matches
 from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.twoview.features import detect
 
-MATCHERS = ("nn", "mnn", "snn", "lightglue")
+MATCHERS = ("nn", "mnn", "snn", "smnn", "lightglue")
 _LIGHTGLUE: dict[tuple[str | None, float], Any] = {}
 
 
@@ -128,6 +129,8 @@ def match_attributes(
         keep = out["mutual"]
     elif matcher == "snn":
         keep = out["ratio"] < ratio
+    elif matcher == "smnn":
+        keep = out["mutual"] & (out["ratio"] < ratio)
     else:
         return out
     return {k: v[keep] for k, v in out.items()}
