@@ -393,6 +393,47 @@ def test_hloc_filter_in_batches_gives_the_verdicts_of_one_pair_at_a_time(weight,
     assert not (tmp_path / "x.h5").exists()
 
 
+@pytest.mark.realdata
+def test_hloc_filter_tells_nn_matches_from_a_learned_matchers(data_dir, tmp_path):
+    """matcher=auto: NN matches get pose-v3's mutual pre-filter; matches that are not their keypoint's
+    descriptor NN (a learned matcher's) are not pre-filtered and their scores are match_scores."""
+    from lmc_kornia.hloc import filter_matches
+    from lmc_kornia.model.side import descriptor_cues
+
+    names = _write_hloc(tmp_path, data_dir)
+    f, m, pairs = tmp_path / "features.h5", tmp_path / "matches.h5", tmp_path / "pairs.txt"
+    refiner = LMCRefiner.from_pretrained("pose-v3")
+    key = "db-0001.jpg/db-0006.jpg"
+    learned = tmp_path / "learned.h5"  # a quarter of the matches moved to the second-nearest neighbour
+    with h5py.File(f) as ff, h5py.File(m) as fm, h5py.File(learned, "w") as fl:
+        d0, d1 = (torch.from_numpy(np.asarray(ff[n]["descriptors"], np.float32).T) for n in names[:2])
+        for k in ("db-0001.jpg/db-0006.jpg", "query-0012.jpg/db-0001.jpg", "db-0006.jpg/query-0012.jpg"):
+            for ds in ("matches0", "matching_scores0"):
+                fl[f"{k}/{ds}"] = fm[k][ds][:]
+        m0 = fl[key]["matches0"][:]
+        rows = np.flatnonzero(m0 >= 0)[::4]
+        m0[rows] = torch.cdist(d0[rows], d1).topk(2, largest=False).indices[:, 1].numpy()
+        fl[key]["matches0"][...] = m0
+    auto = filter_matches(f, m, pairs, tmp_path / "auto.h5", refiner)
+    nn = filter_matches(f, m, pairs, tmp_path / "nn.h5", refiner, matcher="nn")
+    assert auto == {**nn, "learned": 0} and nn["learned"] == 0
+    outs = {}
+    for mode in ("auto", "learned", "nn"):
+        counts = filter_matches(f, learned, pairs, tmp_path / f"l_{mode}.h5", refiner, matcher=mode)
+        with h5py.File(tmp_path / f"l_{mode}.h5") as fo:
+            outs[mode] = (counts, np.asarray(fo[key]["matches0"]))
+    assert outs["auto"][0]["learned"] == 1 and outs["nn"][0]["learned"] == 0  # the other pair is NN
+    assert np.array_equal(outs["auto"][1], outs["learned"][1])
+    kept = {mode: np.flatnonzero(outs[mode][1] >= 0) for mode in outs}
+    mutual = {
+        mode: descriptor_cues(d0, d1, torch.from_numpy(np.stack([k, outs[mode][1][k]], 1)))[1].numpy()
+        for mode, k in kept.items()
+    }
+    assert mutual["nn"].all() and not mutual["learned"].all()  # pre-filtered as NN matching, or not
+    with pytest.raises(ValueError, match="matcher must be one of"):
+        filter_matches(f, m, pairs, tmp_path / "x.h5", refiner, matcher="superglue")
+
+
 def test_hloc_filter_refuses_an_lmcnet_f_weight_by_name(tmp_path):
     from lmc_kornia.hloc import filter_matches
 
@@ -508,7 +549,7 @@ def _scm_weights():
 
 @pytest.mark.realdata
 @pytest.mark.slow
-def test_refiner_after_kornias_disk_and_lightglue_with_the_real_local_weights(data_dir):
+def test_refiner_after_kornias_disk_and_lightglue_with_the_real_local_weights(data_dir, tmp_path):
     # #25 item 3 / #27 item 3: kornia's own DISK + LightGlue with the authors' weights, offline
     import torch.nn.functional as F
     from kornia.geometry.epipolar import (
@@ -556,6 +597,47 @@ def test_refiner_after_kornias_disk_and_lightglue_with_the_real_local_weights(da
     assert kept.sum() > 0
     assert float(good[kept].float().mean()) >= float(good.float().mean())  # no less precise than LightGlue
     assert float(kept[good].float().mean()) > 0.7  # and keeps most of the consistent matches
+    _hloc_reads_lightglue_as_learned(disk, lg, imgs, tmp_path)
+
+
+def _hloc_reads_lightglue_as_learned(disk, lg, imgs, tmp_path):
+    """hloc_filter matcher=auto on DISK + LightGlue's real matches in hloc's layout: read as a learned
+    matcher's (its scores given, no mutual pre-filter), as matcher=learned; matcher=nn pre-filters."""
+    from lmc_kornia.adapters import lightglue_features
+    from lmc_kornia.hloc import filter_matches
+    from lmc_kornia.model.side import descriptor_cues
+
+    with torch.inference_mode():
+        feats = [disk(im, n=1024, pad_if_not_divisible=True)[0] for im in imgs]
+        sizes = [im.shape[-2:] for im in imgs]
+        lgf = [lightglue_features(f.keypoints, f.descriptors, *hw) for f, hw in zip(feats, sizes)]
+        res = lg({"image0": lgf[0], "image1": lgf[1]})
+    m, sc = res["matches"][0], res["scores"][0]
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        for name, ft, (h, w) in zip(("a.png", "b.png"), feats, sizes, strict=True):
+            g = f.create_group(name)
+            g["keypoints"], g["descriptors"] = ft.keypoints.numpy(), ft.descriptors.numpy().T
+            g["scores"], g["image_size"] = ft.detection_scores.numpy(), np.array([w, h])
+    m0 = -np.ones(len(feats[0].keypoints), np.int32)
+    m0[m[:, 0].numpy()] = m[:, 1].numpy()
+    s0 = np.zeros(len(m0), np.float32)
+    s0[m[:, 0].numpy()] = sc.numpy()
+    with h5py.File(tmp_path / "m.h5", "w") as f:
+        f["a.png/b.png/matches0"], f["a.png/b.png/matching_scores0"] = m0, s0
+    (tmp_path / "p.txt").write_text("a.png b.png\n")
+    refiner, kept = LMCRefiner.from_pretrained("pose-v3"), {}
+    for mode in ("auto", "learned", "nn"):
+        files = [tmp_path / n for n in ("f.h5", "m.h5", "p.txt", f"{mode}.h5")]
+        counts = filter_matches(*files, refiner, matcher=mode)
+        assert counts["learned"] == (mode != "nn"), mode
+        with h5py.File(tmp_path / f"{mode}.h5") as f:
+            kept[mode] = np.asarray(f["a.png/b.png/matches0"]) >= 0
+    assert np.array_equal(kept["auto"], kept["learned"])
+    _, mutual = descriptor_cues(feats[0].descriptors, feats[1].descriptors, m)
+    flag = np.zeros(len(m0), bool)
+    flag[m[:, 0].numpy()] = mutual.numpy() > 0.5
+    assert (~flag & (m0 >= 0)).any()  # LightGlue matches that are not descriptor-mutual ...
+    assert not (kept["nn"] & ~flag).any() and (kept["learned"] & ~flag).any()  # ... kept only as learned
 
 
 @pytest.mark.realdata

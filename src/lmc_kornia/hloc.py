@@ -33,6 +33,9 @@ from lmc_kornia.model.side import descriptor_cues
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import resolve_device
 
+#: what made an hloc matches.h5 (:func:`filter_matches`)
+MATCHERS = ("auto", "nn", "learned")
+
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     """hloc's key of a pair in ``matches.h5``."""
@@ -101,6 +104,7 @@ def filter_matches(
     pseudo_focal: float = 1.0,
     batch_size: int = 8,
     device: str | torch.device | None = None,
+    matcher: str = "auto",
 ) -> dict[str, int]:
     """Write ``output``: ``matches`` with LMCNet's rejections as ``-1`` for the listed pairs.
 
@@ -114,10 +118,19 @@ def filter_matches(
             one; fewer, larger calls are faster per pair).
         device: where the refiner runs (``None``: CUDA when available, else the CPU); the
             refiner is moved there and put in eval mode.
+        matcher: what made ``matches.h5``, for a weight that reads side information
+            (``pose-v3``): ``"nn"`` (hloc's NN-ratio / NN-mutual: the Lowe ratio and mutual flag
+            come from the descriptors, the mutual pre-filter applies), ``"learned"`` (SuperGlue,
+            LightGlue: ``matching_scores0`` are the matcher's confidences, given as
+            ``match_scores``; a learned matcher's matches are not pre-filtered) or ``"auto"``
+            (per pair: learned when more than 0.5 % of its matches are not their keypoint's
+            descriptor nearest neighbour, by L2 distance nor by dot product, which NN matching
+            never gives).
 
     Returns:
-        ``{"pairs", "missing", "kept", "rejected", "repeated"}`` counts (``repeated``: a pair
-        listed again, either order, filtered once).
+        ``{"pairs", "missing", "kept", "rejected", "repeated", "learned"}`` counts
+        (``repeated``: a pair listed again, either order, filtered once; ``learned``: pairs
+        scored as a learned matcher's).
 
     Raises:
         FileNotFoundError: an input or the output's folder missing; ValueError: ``output`` is
@@ -137,11 +150,13 @@ def filter_matches(
             raise ValueError(f"output must be a new file, not the input {name} file {path}")
     if not output.parent.is_dir():
         raise FileNotFoundError(f"the output's folder does not exist: {output.parent}")
+    if matcher not in MATCHERS:
+        raise ValueError(f"matcher must be one of {MATCHERS} (what made matches.h5), got {matcher!r}")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be an int >= 1 (pairs per refiner call), got {batch_size!r}")
     refiner = refiner.to(resolve_device(device)).eval()
     pair_list = read_pairs(pairs)
-    counts = {"pairs": 0, "missing": 0, "kept": 0, "rejected": 0, "repeated": 0}
+    counts = {"pairs": 0, "missing": 0, "kept": 0, "rejected": 0, "repeated": 0, "learned": 0}
     done: set[str] = set()
     # filtered in a copy, renamed over output at the end: an error or a kill leaves no
     # unfiltered or half-filtered file under the output's name (a previous output stays)
@@ -161,9 +176,15 @@ def filter_matches(
                 done.add(key)
                 a, b = (n1, n0) if reverse else (n0, n1)  # stored orientation: matches0 indexes a's keypoints
                 with _named(f"{n0} {n1}"):
-                    item = _read_pair(fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal)
+                    item = _read_pair(
+                        fm[key], ff, a, b, f"{n0} {n1}", refiner, cameras, pseudo_focal, matcher
+                    )
                 counts["pairs"] += 1
                 if item is not None:
+                    counts["learned"] += "match_scores" in item.data
+                    if batch and set(item.data) != set(batch[0].data):  # one batch, one set of inputs
+                        _filter_batch(batch, refiner, counts)
+                        batch = []
                     batch.append(item)
                 if len(batch) == batch_size:
                     _filter_batch(batch, refiner, counts)
@@ -212,6 +233,7 @@ def _read_pair(
     refiner: LMCRefiner,
     cameras: dict[str, tuple[np.ndarray, np.ndarray]] | None,
     pseudo_focal: float,
+    matcher: str = "auto",
 ) -> _Pair | None:
     """The refiner's inputs of one stored pair (checked), or None when it has no match."""
     for n in (a, b):
@@ -229,7 +251,7 @@ def _read_pair(
     if len(valid) == 0:
         return None
     scores = _read(grp, "matching_scores0", f"matches of pair {pair}").astype(np.float64).copy()
-    side = _side_inputs(refiner, ff[a], ff[b], valid, m[valid], scores[valid], pair)
+    side = _side_inputs(refiner, ff[a], ff[b], valid, m[valid], scores[valid], pair, matcher)
     data = _inputs(refiner, k0_all[valid], k1_all[m[valid]], ff[a], ff[b], a, b, cameras, pseudo_focal, side)
     return _Pair(pair, grp, m, scores, valid, data)
 
@@ -278,21 +300,33 @@ def _side_inputs(
     i1: np.ndarray,
     scores: np.ndarray,
     pair: str,
+    matcher: str = "auto",
 ) -> dict[str, torch.Tensor]:
     """The side information a weight reads: Lowe ratio and mutual flag from hloc's descriptors
-    ``(D, N)``, or the matcher's ``matching_scores0`` as ``match_scores``."""
+    ``(D, N)``, and for a learned matcher (``matcher``, see :func:`filter_matches`) its
+    ``matching_scores0`` as ``match_scores`` (a weight without that channel is not pre-filtered)."""
     side = refiner.net.conf.get("side_info") or []
     if not side:
         return {}
+    out: dict[str, torch.Tensor] = {}
+    learned = matcher == "learned"
     if "ratio" in side and "descriptors" in f0 and "descriptors" in f1:
         d0 = torch.from_numpy(np.asarray(f0["descriptors"], dtype=np.float32).T)
         d1 = torch.from_numpy(np.asarray(f1["descriptors"], dtype=np.float32).T)
         idx = torch.from_numpy(np.stack([i0, i1], 1))
-        ratio, mutual = descriptor_cues(d0, d1, idx)
-        return {"ratio": ratio, "mutual": mutual}
-    if "match_scores" in side:
-        return {"match_scores": torch.from_numpy(np.clip(scores, 0.0, 1.0)).float()}
-    raise ValueError(f"features of pair {pair}: this weight needs the descriptors for its side information")
+        dm = torch.cdist(d0, d1)
+        if matcher == "auto":  # NN matching gives each keypoint its nearest neighbour (L2 or dot product)
+            i0, i1 = idx.unbind(1)
+            far = (dm[i0].argmin(1) != i1) & ((d0[i0] @ d1.T).argmax(1) != i1)
+            learned = bool(far.sum() > 0.005 * len(i1))
+        out["ratio"], out["mutual"] = descriptor_cues(d0, d1, idx, dm)
+    if learned or (not out and "match_scores" in side):
+        out["match_scores"] = torch.from_numpy(np.clip(scores, 0.0, 1.0)).float()
+    if not any(k in side for k in out):
+        raise ValueError(
+            f"features of pair {pair}: this weight needs the descriptors for its side information"
+        )
+    return out
 
 
 def _inputs(

@@ -50,6 +50,7 @@ def run(cfg: DictConfig) -> dict[str, int]:
         cfg.pseudo_focal,
         batch_size=cfg.batch_size,
         device=cfg.device,
+        matcher=cfg.matcher,
     )
     log.info("hloc_filter: %s", json.dumps(counts))
     return counts
