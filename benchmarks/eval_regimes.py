@@ -20,8 +20,8 @@ RANSAC's draws and the labels' own errors. ``--val-lg`` / ``--val-internet-lg``:
 on the validation sets, from caches of ``prepare features=disk_lightglue`` (LightGlue's matches
 above 0.1 of those prepared at 0.01). ``--regimes raw ratio`` runs only those (with the mutual
 pre-filter a weight scores the raw input's mutual subset, so raw = mutual); ``mutual_ratio``
-(named only, out of the spread) is hloc's SIFT default, the ratio survivors' mutual subset. An LMCNet-F weight
-reads the caches' SIFT features too (``data.features=true``).
+(named only, out of the spread) is hloc's SIFT default, the ratio survivors' mutual subset. An
+LMCNet-F weight reads the caches' SIFT features too (``data.features=true``).
 
 Usage::
 

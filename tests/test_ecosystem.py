@@ -394,7 +394,7 @@ def test_hloc_filter_in_batches_gives_the_verdicts_of_one_pair_at_a_time(weight,
 
 
 @pytest.mark.realdata
-def test_hloc_filter_tells_nn_matches_from_a_learned_matchers(data_dir, tmp_path):
+def test_hloc_filter_tells_nn_matches_from_learned_ones(data_dir, tmp_path):
     """matcher=auto: NN matches get pose-v3's mutual pre-filter; matches that are not their keypoint's
     descriptor NN (a learned matcher's) are not pre-filtered and their scores are match_scores."""
     from lmc_kornia.hloc import filter_matches

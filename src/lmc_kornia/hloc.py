@@ -316,9 +316,9 @@ def _side_inputs(
         idx = torch.from_numpy(np.stack([i0, i1], 1))
         dm = torch.cdist(d0, d1)
         if matcher == "auto":  # NN matching gives each keypoint its nearest neighbour (L2 or dot product)
-            i0, i1 = idx.unbind(1)
-            far = (dm[i0].argmin(1) != i1) & ((d0[i0] @ d1.T).argmax(1) != i1)
-            learned = bool(far.sum() > 0.005 * len(i1))
+            rows, cols = idx.unbind(1)
+            far = (dm[rows].argmin(1) != cols) & ((d0[rows] @ d1.T).argmax(1) != cols)
+            learned = bool(far.sum() > 0.005 * len(cols))
         out["ratio"], out["mutual"] = descriptor_cues(d0, d1, idx, dm)
     if learned or (not out and "match_scores" in side):
         out["match_scores"] = torch.from_numpy(np.clip(scores, 0.0, 1.0)).float()

@@ -1,10 +1,10 @@
 """Putative matches between two images' local features: kornia's descriptor matchers and LightGlue.
 
 The putatives are, as the reference, the plain nearest neighbour of every image-0 keypoint
-(``matcher="nn"``), or its mutual (``"mnn"``), Lowe-ratio (``"snn"``, ``ratio``) or both (``"smnn"``:
-hloc's ``NN-ratio`` with its mutual check) subsets; each
-putative carries its Lowe ratio (best / second-best descriptor distance) and whether it is a
-mutual nearest neighbour, which the ``ratio``, ``mutual`` and ``adalam`` pruners read.
+(``matcher="nn"``), or its mutual (``"mnn"``), Lowe-ratio (``"snn"``, ``ratio``) or both
+(``"smnn"``: hloc's ``NN-ratio`` with its mutual check) subsets; each putative carries its Lowe
+ratio (best / second-best descriptor distance) and whether it is a mutual nearest neighbour,
+which the ``ratio``, ``mutual`` and ``adalam`` pruners read.
 ``"lightglue"``: kornia's ``LightGlue`` (DISK variant, the authors' local weights through
 :func:`lmc_kornia.adapters.disk_lightglue`) on DISK features, with its confidence as
 ``match_scores`` (the ratio and mutual flag of each of its matches from the descriptors too).
