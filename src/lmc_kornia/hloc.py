@@ -317,7 +317,8 @@ def _side_inputs(
         dm = torch.cdist(d0, d1)
         if matcher == "auto":  # NN matching gives each keypoint its nearest neighbour (L2 or dot product)
             rows, cols = idx.unbind(1)
-            far = (dm[rows].argmin(1) != cols) & ((d0[rows] @ d1.T).argmax(1) != cols)
+            not_l2 = dm[rows].argmin(1) != cols  # the dot products only of those (none for NN matches)
+            far = (d0[rows[not_l2]] @ d1.T).argmax(1) != cols[not_l2]
             learned = bool(far.sum() > 0.005 * len(cols))
         out["ratio"], out["mutual"] = descriptor_cues(d0, d1, idx, dm)
     if learned or (not out and "match_scores" in side):
