@@ -56,7 +56,7 @@ class LMCMatcher(nn.Module):
             computed here) or path, or an :class:`LMCRefiner`.
         match_mode: kornia ``DescriptorMatcher`` mode (``"nn"``, ``"snn"``, ``"mnn"``, ``"smnn"``).
         th: its ratio threshold (``snn``/``smnn``).
-        threshold: inlier threshold on the probability (None: the weight's).
+        threshold: inlier threshold on the probability, one for every pair (None: the weight's own).
         pseudo_focal: K from the image size for ``K^{-1}`` weights without intrinsics.
         backend: :meth:`LMCRefiner.set_backend`'s (``"torch"`` or ``"onnxruntime"``) for a named
             weight; a given refiner keeps its own.
@@ -93,8 +93,8 @@ class LMCMatcher(nn.Module):
         else:
             refiner = LMCRefiner.from_pretrained(pretrained, backend=backend)
         self.refiner = refiner
-        if threshold is not None:
-            self.refiner.threshold = float(threshold)
+        if threshold is not None:  # one threshold for every pair
+            self.refiner.threshold, self.refiner.threshold_ratio_tested = float(threshold), None
         if turn_search is not None:
             self.refiner.turn_search = bool(turn_search)
         self.matcher = DescriptorMatcher(match_mode, th)

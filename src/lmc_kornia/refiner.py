@@ -25,6 +25,7 @@ from lmc_kornia.model.side import (
     PREFILTERED_LOGIT,
     SIDE_CHANNELS,
     inlier_probabilities,
+    pair_thresholds,
     prefilter_mask,
     resolve_prefilter,
     side_tensor,
@@ -48,7 +49,8 @@ class LMCRefiner(nn.Module):
     Args:
         pretrained: None (random weights), a known name (:func:`known_weights`) or a path to a
             checkpoint in our format or the authors'.
-        threshold: on ``sigmoid(logit)``; None: the checkpoint's validation-tuned one (else 0.95).
+        threshold: on ``sigmoid(logit)``, for every pair; None: the checkpoint's validation-tuned
+            ones (``threshold``, else 0.95, and ``threshold_ratio_tested``: ``model.side.pair_thresholds``).
         normalization: ``"intrinsics"`` or ``"image"``; a loaded checkpoint's own value wins.
         backend: ``"torch"`` or ``"onnxruntime"`` (:meth:`set_backend`).
         prefilter: ``"auto"`` (``"mutual"`` for weights reading the mutual flag), ``"none"`` or
@@ -82,7 +84,7 @@ class LMCRefiner(nn.Module):
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
         if threshold is not None and not 0.0 <= float(threshold) <= 1.0:
             raise ValueError(f"threshold is on sigmoid(logit) and must be in [0, 1], got {threshold}")
-        self.threshold = 0.95 if threshold is None else float(threshold)
+        self.threshold, self.threshold_ratio_tested = 0.95 if threshold is None else float(threshold), None
         self.normalization = normalization
         self.meta: dict[str, Any] = {}
         if pretrained is None:
@@ -95,7 +97,8 @@ class LMCRefiner(nn.Module):
         else:
             other = type(self).from_pretrained(pretrained)
             self.net, self.normalization, self.meta = other.net, other.normalization, other.meta
-            self.threshold = other.threshold if threshold is None else float(threshold)
+            if threshold is None:
+                self.threshold, self.threshold_ratio_tested = other.threshold, other.threshold_ratio_tested
         self.eval()
         self.set_backend(backend)
         self.prefilter = resolve_prefilter(prefilter, self.net.conf["side_info"])
@@ -173,7 +176,7 @@ class LMCRefiner(nn.Module):
             ref = cls.__new__(cls)
             nn.Module.__init__(ref)
             ref.net = LMCNet.from_official_checkpoint(ckpt, source=source)
-            ref.threshold, ref.normalization = 0.95, "intrinsics"
+            ref.threshold, ref.threshold_ratio_tested, ref.normalization = 0.95, None, "intrinsics"
             ref.backend, ref._onnx, ref.prefilter, ref.turn_search = "torch", None, "none", False
             ref.meta = {"source": source, "format": "official"}
             return ref.eval()
@@ -189,7 +192,7 @@ class LMCRefiner(nn.Module):
             raise ValueError(
                 f"{source}: weights do not fit the recorded architecture {cfg.get('model')}: {err}"
             ) from err
-        ref.meta = dict(ckpt.get("meta", {}))
+        ref.meta, ref.threshold_ratio_tested = dict(ckpt.get("meta", {})), cfg.get("threshold_ratio_tested")
         return ref.eval()
 
     def checkpoint_dict(self, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -202,6 +205,7 @@ class LMCRefiner(nn.Module):
                 "model": dict(self.net.conf),
                 "threshold": self.threshold,
                 "normalization": self.normalization,
+                **({"threshold_ratio_tested": t} if (t := self.threshold_ratio_tested) is not None else {}),
             },
             "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
             "meta": {"lmc_kornia": __version__, **self.meta, **(meta or {})},
@@ -366,8 +370,8 @@ class LMCRefiner(nn.Module):
                 ``match_scores``. Other keys are passed through.
 
         Returns:
-            a new dict: every input key plus ``inlier_logits``, ``inlier_probs``, ``inliers``
-            (bool), all :math:`(NC,)`; with ``turn_search``, ``turn1`` :math:`(B,)` degrees per item.
+            a new dict: every input key plus ``inlier_logits``, ``inlier_probs``, ``inliers`` (bool:
+            above its pair's threshold), all :math:`(NC,)`; with ``turn_search``, ``turn1`` :math:`(B,)`.
         """
         k0, k1, bidx = flat_matches(data)
         nc = k0.shape[0]
@@ -389,7 +393,8 @@ class LMCRefiner(nn.Module):
         probs = self.probabilities(flat)
         out["inlier_logits"] = flat
         out["inlier_probs"] = probs
-        out["inliers"] = probs > self.threshold
+        thr = pair_thresholds(self.threshold, self.threshold_ratio_tested, layout.mask, feats, probs.dtype)
+        out["inliers"] = probs > layout.unpad(thr[:, None].expand(layout.mask.shape))
         if self.turn_search:
             out["turn1"] = layout.per_id(turns)
         return out

@@ -37,8 +37,8 @@ def run(cfg: DictConfig) -> dict[str, int]:
     refiner = LMCRefiner.from_pretrained(
         cfg.checkpoint, backend=cfg.backend, prefilter=cfg.prefilter, turn_search=cfg.turn_search
     )
-    if cfg.threshold is not None:
-        refiner.threshold = float(cfg.threshold)
+    if cfg.threshold is not None:  # one threshold for every pair
+        refiner.threshold, refiner.threshold_ratio_tested = float(cfg.threshold), None
     cameras = read_cameras(cfg.cameras) if cfg.cameras else None
     counts = filter_matches(
         cfg.features,

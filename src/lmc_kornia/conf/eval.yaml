@@ -14,7 +14,7 @@ name: null                # the name of the evaluated set in the outputs (defaul
 pruners: [none, lmf, lmcnet]
 # a named weight (pose-v2: coordinates only, any dataset; pose-v3 needs pairs_file= for its descriptor cues; pose-sift-v2, dynamic-v1, ...) or a path
 checkpoint: pose-v2
-lmcnet_threshold: null    # null: the checkpoint's threshold
+lmcnet_threshold: null    # null: the checkpoint's threshold(s): threshold, threshold_ratio_tested
 lmcnet_prefilter: auto    # auto: mutual for weights that read the mutual flag (pose-v3) | none | mutual
 lmcnet_turn_search: false # true: image 2 also scored turned back by 90/180/270 deg, the most confident turn kept (4x the work)
 pseudo_focal: 1.0         # K^{-1} models on pairs without intrinsics: K with focal this x the long side

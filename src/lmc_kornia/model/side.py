@@ -191,3 +191,34 @@ def descriptor_cues(
         ratio = torch.ones(len(i0), device=dm.device)
     mutual = (dm.argmin(0)[i1] == i0).float()
     return ratio.clamp(0.0, 1.0), mutual
+
+
+#: a pair whose every match has a Lowe ratio at or below this was ratio-tested by its matcher
+RATIO_TESTED_MAX = 0.9
+
+
+def ratio_tested(given: Mapping[str, Tensor | None], mask: Tensor) -> Tensor:
+    """:math:`(B,)` bools: the pairs given as a ratio test's survivors (descriptor cues, no
+    ``match_scores``, every real row's ``ratio`` <= :data:`RATIO_TESTED_MAX`). Plain nearest
+    neighbours of a few hundred keypoints or more always hold ambiguous matches above it."""
+    ratio = given.get("ratio")
+    if ratio is None or given.get("match_scores") is not None:
+        return torch.zeros(mask.shape[0], dtype=torch.bool, device=mask.device)
+    high = (ratio.to(mask.device) > RATIO_TESTED_MAX) & mask
+    return mask.any(1) & ~high.any(1)
+
+
+def pair_thresholds(
+    threshold: float,
+    threshold_ratio_tested: float | None,
+    mask: Tensor,
+    given: Mapping[str, Tensor | None],
+    dtype: torch.dtype = torch.float32,
+) -> Tensor:
+    """:math:`(B,)` each pair's threshold on the inlier probability: ``threshold_ratio_tested`` for
+    the :func:`ratio_tested` pairs where a weight has one (ratio-test survivors hold fewer
+    outliers; its value is chosen on validation pose AUC, docs/training.md), else ``threshold``."""
+    out = torch.full(mask.shape[:1], float(threshold), dtype=dtype, device=mask.device)
+    if threshold_ratio_tested is None:
+        return out
+    return out.masked_fill(ratio_tested(given, mask), float(threshold_ratio_tested))

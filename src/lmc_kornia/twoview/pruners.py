@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from lmc_kornia.lmf import laplacian_motion_fitting
-from lmc_kornia.model.side import SIDE_CHANNELS, prefer_learned
+from lmc_kornia.model.side import SIDE_CHANNELS, pair_thresholds, prefer_learned
 from lmc_kornia.refiner import LMCRefiner
 from lmc_kornia.runtime import resolve_device
 from lmc_kornia.twoview.estimators import PairPose
@@ -287,7 +287,8 @@ class LMCNetPruner(Pruner):
         self.refiner = LMCRefiner.from_pretrained(checkpoint, prefilter=prefilter, turn_search=turn_search)
         self.refiner = self.refiner.eval().to(self.device)
         self.pseudo_focal = pseudo_focal
-        self.threshold = self.refiner.threshold if threshold is None else threshold
+        if threshold is not None:  # one threshold for every pair
+            self.refiner.threshold, self.refiner.threshold_ratio_tested = float(threshold), None
         self.warned = False
         if self.refiner.net.conf.get("image_feats_dim"):
             self.name = "lmcnet (LMCNet-F)"
@@ -340,4 +341,7 @@ class LMCNetPruner(Pruner):
         # the refiner's own path after normalisation: side information, the pre-filter, the backend
         with torch.no_grad():
             logits = self.refiner.score_normalized(xs, **feats, **given)
-        return (self.refiner.probabilities(logits) > self.threshold)[0].cpu().numpy()
+        ref, probs = self.refiner, self.refiner.probabilities(logits)
+        every = torch.ones_like(probs, dtype=torch.bool)
+        thr = pair_thresholds(ref.threshold, ref.threshold_ratio_tested, every, given, probs.dtype)
+        return (probs > thr[:, None])[0].cpu().numpy()

@@ -12,7 +12,7 @@ pairs: null               # the pairs list (name0 name1 per line) whose matches 
 output: null              # the filtered matches.h5 to write (same layout)
 cameras: null             # optional: per-image intrinsics, 'name MODEL W H params...' (hloc's query lists)
 checkpoint: pose-v3       # a weight without LMCNet-F features (name or path): pose-v3, pose-v2
-threshold: null           # null: the weight's
+threshold: null           # null: the weight's own (and its threshold_ratio_tested); a value: one for every pair
 matcher: auto             # what made matches.h5: nn (NN-ratio/NN-mutual) | learned (SuperGlue, LightGlue: its scores) | auto (per pair)
 pseudo_focal: 1.0         # K^{-1} weights without cameras: focal this x the long side
 batch_size: 8             # pairs per batched refiner call (the same verdicts as one by one, faster per pair)
