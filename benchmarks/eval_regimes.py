@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -198,8 +199,9 @@ def main() -> None:
         lines.append("")
     text = "\n".join(lines)
     (out / "regimes_eval.md").write_text(
-        "# Pose AUC@10 (x100) by input regime\n\nMade by `python benchmarks/eval_regimes.py` "
-        "(its docstring: sets, regimes, estimator). Spread: max - min over raw / ratio / mutual; "
+        "# Pose AUC@10 (x100) by input regime\n\nMade by `python benchmarks/eval_regimes.py "
+        f"{' '.join(sys.argv[1:])}` (its docstring: sets, regimes, estimator), {args.repeats} RANSAC "
+        "draw(s) per pair. Spread: max - min over raw / ratio / mutual; "
         "`<weight>@none`: the weight with `lmcnet_prefilter=none`.\n\n" + text
     )
     print(text)
