@@ -8,15 +8,7 @@ import torch
 
 from lmc_kornia import LMCMatcher, LMCRefiner
 from lmc_kornia.model.side import RATIO_TESTED_MAX, pair_thresholds, ratio_tested
-from tests.helpers import coherent_motion
-
-SMALL = {"channels": 16, "clusters": 8, "num_blocks": 1, "k_e": 8}
-K = torch.tensor([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
-
-
-def _pair(n, seed):
-    xs, _ = coherent_motion(n, 0.5, seed)
-    return xs[0, :, :2] * 300 + 320, xs[0, :, 2:] * 300 + 320
+from tests.test_side import SMALL, K, _pair
 
 
 def test_ratio_tested_reads_every_real_row_and_only_descriptor_cues():
@@ -33,7 +25,7 @@ def test_ratio_tested_reads_every_real_row_and_only_descriptor_cues():
 
 def _two_pairs():
     """One pair of ratio-test survivors, one of plain nearest neighbours, as a kornia flat dict."""
-    (a0, a1), (b0, b1) = _pair(120, 0), _pair(150, 1)
+    (a0, a1), (b0, b1) = ((k0[0], k1[0]) for k0, k1 in (_pair(120, 0), _pair(150, 1)))
     g = torch.Generator().manual_seed(2)
     ratio = torch.cat([torch.rand(120, generator=g) * 0.8, torch.rand(150, generator=g)])
     return {

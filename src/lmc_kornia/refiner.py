@@ -394,7 +394,7 @@ class LMCRefiner(nn.Module):
         out["inlier_logits"] = flat
         out["inlier_probs"] = probs
         thr = pair_thresholds(self.threshold, self.threshold_ratio_tested, layout.mask, feats, probs.dtype)
-        out["inliers"] = probs > layout.unpad(thr[:, None].expand(layout.mask.shape))
+        out["inliers"] = probs > thr[layout.item]  # each row at its pair's threshold
         if self.turn_search:
             out["turn1"] = layout.per_id(turns)
         return out
